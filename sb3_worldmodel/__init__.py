@@ -1,0 +1,25 @@
+"""sb3-worldmodel: World Models (VAE + MDN-RNN) as Gymnasium wrappers for Stable-Baselines3 agents."""
+
+__version__ = "0.1.0"
+
+from sb3_worldmodel.errors import CheckpointError, UserError  # noqa: E402
+from sb3_worldmodel.mdrnn import MDRNN, gmm_nll, mdrnn_loss  # noqa: E402
+from sb3_worldmodel.vae import ConvVAE, vae_loss  # noqa: E402
+from sb3_worldmodel.world_model import Preprocessing, WorldModel, WorldModelConfig, init_world_model  # noqa: E402
+from sb3_worldmodel.wrappers import WorldModelObsWrapper  # noqa: E402
+
+__all__ = [
+    "MDRNN",
+    "CheckpointError",
+    "ConvVAE",
+    "Preprocessing",
+    "UserError",
+    "WorldModel",
+    "WorldModelConfig",
+    "WorldModelObsWrapper",
+    "__version__",
+    "gmm_nll",
+    "init_world_model",
+    "mdrnn_loss",
+    "vae_loss",
+]

@@ -1,0 +1,9 @@
+"""Errors a user can fix. The CLI prints them as one line on stderr and exits with code 2."""
+
+
+class UserError(Exception):
+    """Bad input from the user: a path, a file or a flag value. The message names the thing and the problem."""
+
+
+class CheckpointError(UserError, ValueError):
+    """A checkpoint file that is missing, foreign, truncated, too new or does not match its config."""

@@ -1,0 +1,33 @@
+"""Shared fixtures: an untrained world model on disk, and a few real CarRacing-v3 frames."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_worldmodel.world_model import init_world_model
+
+
+@pytest.fixture(scope="session")
+def wm_path(tmp_path_factory) -> str:
+    """An untrained world-model checkpoint (what `sb3-wm init-wm` writes)."""
+    path = tmp_path_factory.mktemp("wm") / "world_model.pt"
+    init_world_model(seed=0).save(path)
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def car_frames() -> np.ndarray:
+    """48 real CarRacing-v3 frames (96x96x3 uint8) from two seeded episodes with random actions."""
+    frames = []
+    for seed in (0, 1):
+        env = gym.make("CarRacing-v3")
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+        for step in range(74):
+            frame, *_ = env.step(env.action_space.sample())
+            if step >= 50:  # past the zoom-in at the start
+                frames.append(frame)
+        env.close()
+    return np.stack(frames)
