@@ -6,7 +6,7 @@ from sb3_worldmodel.errors import CheckpointError, UserError  # noqa: E402
 from sb3_worldmodel.mdrnn import MDRNN, gmm_nll, mdrnn_loss  # noqa: E402
 from sb3_worldmodel.vae import ConvVAE, vae_loss  # noqa: E402
 from sb3_worldmodel.world_model import Preprocessing, WorldModel, WorldModelConfig, init_world_model  # noqa: E402
-from sb3_worldmodel.wrappers import WorldModelObsWrapper  # noqa: E402
+from sb3_worldmodel.wrappers import VecWorldModel, WorldModelObsWrapper  # noqa: E402
 
 __all__ = [
     "MDRNN",
@@ -16,6 +16,7 @@ __all__ = [
     "UserError",
     "WorldModel",
     "WorldModelConfig",
+    "VecWorldModel",
     "WorldModelObsWrapper",
     "__version__",
     "gmm_nll",

@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.world_model import WorldModel
@@ -109,3 +110,78 @@ class WorldModelObsWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._state = self.world_model.step(self._z, np.asarray(action, dtype=np.float32), self._state)
         self._z = self._encode(frame)
         return self._observation(), reward, terminated, truncated, info
+
+
+class VecWorldModel(VecEnvWrapper):
+    """
+    Batched :class:`WorldModelObsWrapper` for SB3 VecEnvs: raw frames from every env go through one VAE
+    encode and one LSTM step per step. Observations equal the per-env wrapper's, across episode boundaries:
+    ``infos[i]["terminal_observation"]`` is transformed too, and h is reset for the envs that are done.
+
+    :param venv: a VecEnv of raw CarRacing frames (96x96x3 uint8) with 3-d Box actions
+    :param ckpt: path of a world-model checkpoint, or a loaded :class:`WorldModel`
+    :param device: torch device of the world model
+    :param sample_z: use z ~ N(mu, sigma^2) instead of the mean
+    :param seed: seed of the generator used when ``sample_z`` is True
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        ckpt: str | os.PathLike | WorldModel,
+        device: torch.device | str = "cpu",
+        sample_z: bool = False,
+        seed: int | None = None,
+    ) -> None:
+        world_model = load_world_model(ckpt, device)
+        check_frame_env(venv.observation_space, venv.action_space, world_model.config.action_dim, "VecWorldModel")
+        super().__init__(venv, observation_space=world_model_observation_space(world_model))
+        self.world_model = world_model
+        self.sample_z = sample_z
+        self._generator = torch.Generator(device=world_model.device)
+        if seed is not None:
+            self._generator.manual_seed(seed)
+        self._state = world_model.initial_state(self.num_envs)
+        self._z: torch.Tensor | None = None
+        self._actions: np.ndarray | None = None
+
+    def _encode(self, frames: np.ndarray) -> torch.Tensor:
+        return self.world_model.encode(frames, sample=self.sample_z, generator=self._generator)
+
+    def _observations(self, z: torch.Tensor, hidden: torch.Tensor) -> np.ndarray:
+        return torch.cat([z, hidden], dim=1).cpu().numpy().astype(np.float32, copy=False)
+
+    def reset(self) -> np.ndarray:
+        frames = self.venv.reset()
+        self._state = self.world_model.initial_state(self.num_envs)
+        self._z = self._encode(frames)
+        return self._observations(self._z, self._state[0])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float32)
+        self.venv.step_async(actions)
+
+    def step_wait(self):
+        frames, rewards, dones, infos = self.venv.step_wait()
+        h, c = self.world_model.step(self._z, self._actions, self._state)
+        done_envs = np.flatnonzero(dones)
+        terminal = [int(i) for i in done_envs if infos[i].get("terminal_observation") is not None]
+        # One encode for this step's frames and the terminal frames of the envs that just finished.
+        batch = (
+            np.concatenate([frames, np.stack([infos[i]["terminal_observation"] for i in terminal])])
+            if terminal
+            else frames
+        )
+        z_all = self._encode(batch)
+        self._z = z_all[: self.num_envs]
+        if terminal:
+            terminal_obs = self._observations(z_all[self.num_envs :], h[terminal])
+            for row, i in enumerate(terminal):
+                infos[i]["terminal_observation"] = terminal_obs[row]
+        observations = self._observations(self._z, h)
+        if len(done_envs):
+            reset = torch.as_tensor(done_envs, device=h.device)
+            h, c = h.index_fill(0, reset, 0.0), c.index_fill(0, reset, 0.0)
+            observations[done_envs, self.world_model.config.z_size :] = 0.0
+        self._state = (h, c)
+        return observations, rewards, dones, infos

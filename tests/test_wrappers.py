@@ -9,9 +9,9 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import SubprocVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from sb3_worldmodel import UserError, WorldModel, WorldModelObsWrapper
+from sb3_worldmodel import UserError, VecWorldModel, WorldModel, WorldModelObsWrapper
 
 
 def make_wrapped(wm, max_episode_steps: int | None = None) -> WorldModelObsWrapper:
@@ -96,3 +96,38 @@ def test_sb3_ppo_learns_on_the_wrapped_env(wm_path):
     model.learn(256)
     assert model.num_timesteps >= 256
     assert any(not np.allclose(b, a.detach()) for b, a in zip(before, model.policy.parameters(), strict=True))
+
+
+def test_vec_world_model_equals_per_env_wrapper_across_episode_boundaries(wm_path):
+    model = WorldModel.load(wm_path)
+    lengths = [7, 11, 9]  # envs finish at different steps
+    raw = DummyVecEnv([lambda n=n: gym.make("CarRacing-v3", max_episode_steps=n) for n in lengths])
+    per_env = DummyVecEnv(
+        [lambda n=n: WorldModelObsWrapper(gym.make("CarRacing-v3", max_episode_steps=n), model) for n in lengths]
+    )
+    batched = VecWorldModel(raw, model)
+    assert batched.observation_space == per_env.observation_space
+    for venv in (batched, per_env):
+        venv.seed(3)
+    np.testing.assert_allclose(batched.reset(), per_env.reset(), atol=1e-5)
+    rng = np.random.default_rng(0)
+    boundaries = 0
+    for _ in range(25):
+        actions = rng.uniform([-1, 0, 0], [1, 1, 1], size=(3, 3)).astype(np.float32)
+        obs_b, rew_b, done_b, info_b = batched.step(actions)
+        obs_p, rew_p, done_p, info_p = per_env.step(actions)
+        np.testing.assert_allclose(obs_b, obs_p, atol=1e-5)
+        np.testing.assert_array_equal(rew_b, rew_p)
+        np.testing.assert_array_equal(done_b, done_p)
+        for i in np.flatnonzero(done_b):
+            boundaries += 1
+            np.testing.assert_allclose(info_b[i]["terminal_observation"], info_p[i]["terminal_observation"], atol=1e-5)
+            assert np.all(obs_b[i, 32:] == 0.0)
+    assert boundaries >= 5
+    batched.close()
+    per_env.close()
+
+
+def test_vec_world_model_rejects_pixel_less_envs(wm_path):
+    with pytest.raises(UserError, match="VecWorldModel"):
+        VecWorldModel(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), wm_path)
