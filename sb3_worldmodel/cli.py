@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from sb3_worldmodel.errors import UserError
 
@@ -59,7 +60,35 @@ def _register_info(subparsers) -> None:
     parser.add_argument("checkpoint", help="world-model checkpoint file")
 
 
-REGISTRARS = [_register_init_wm, _register_info]
+# --- bench -----------------------------------------------------------------------------------------------------
+def _bench(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.bench import SECTIONS, run_bench
+
+    unknown = sorted(set(args.sections or []) - set(SECTIONS))
+    if unknown:
+        raise UserError(f"--sections: unknown section(s) {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
+    markdown = run_bench(args.sections, quick=args.quick).to_markdown()
+    print(markdown)
+    if args.out:
+        from sb3_worldmodel.checkpoint import atomic_write
+
+        atomic_write(args.out, lambda tmp: Path(tmp).write_text(markdown))
+        print(f"wrote {args.out}")
+
+
+def _register_bench(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "bench",
+        "Measure env steps/s (stock vs fast), world-model wrapper cost, encode, collection and VAE training speed.",
+        _bench,
+    )
+    parser.add_argument("--sections", nargs="+", help="run only these sections (default: all)")
+    parser.add_argument("--quick", action="store_true", help="fewer steps and repeats: a smoke run, noisier figures")
+    parser.add_argument("--out", help="also write the markdown table to this file")
+
+
+REGISTRARS = [_register_init_wm, _register_info, _register_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

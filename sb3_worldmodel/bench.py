@@ -1,0 +1,153 @@
+"""`sb3-wm bench`: speed measured as ratios from one run (never asserted in tests)."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from sb3_worldmodel.world_model import WorldModel, init_world_model
+
+
+@dataclass
+class BenchRow:
+    """One measured figure."""
+
+    section: str
+    name: str
+    value: float
+    unit: str
+    note: str = ""
+
+
+@dataclass
+class BenchReport:
+    """Every row of one ``sb3-wm bench`` run plus the machine it ran on."""
+
+    rows: list[BenchRow] = field(default_factory=list)
+
+    def add(self, section: str, name: str, value: float, unit: str, note: str = "") -> None:
+        self.rows.append(BenchRow(section, name, value, unit, note))
+
+    def to_markdown(self) -> str:
+        lines = [f"Machine: {machine_description()}", ""]
+        section = None
+        for row in self.rows:
+            if row.section != section:
+                section = row.section
+                lines += ["", f"### {section}", "", "| measure | value | unit | note |", "|---|---:|---|---|"]
+            value = f"{row.value:,.0f}" if abs(row.value) >= 100 else f"{row.value:.3g}"
+            lines.append(f"| {row.name} | {value} | {row.unit} | {row.note} |")
+        return "\n".join(lines).replace("\n\n\n", "\n\n") + "\n"
+
+
+def machine_description() -> str:
+    import gymnasium
+    import stable_baselines3
+
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, Python "
+        f"{platform.python_version()}, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+        f"gymnasium {gymnasium.__version__}, stable-baselines3 {stable_baselines3.__version__}"
+    )
+
+
+def _best_rate(work: Callable[[], int], repeats: int) -> float:
+    """Items per second of the fastest of ``repeats`` runs of ``work`` (which returns its item count)."""
+    best = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        items = work()
+        best = max(best, items / (time.perf_counter() - start))
+    return best
+
+
+def recorded_frames(count: int, seed: int = 0) -> np.ndarray:
+    """Real CarRacing-v3 frames (past the start zoom) under random actions, for world-model timings."""
+    import gymnasium as gym
+
+    env = gym.make("CarRacing-v3")
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    frames = []
+    while len(frames) < count:
+        frame, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        frames.append(frame)
+        if terminated or truncated:
+            env.reset()
+    env.close()
+    return np.stack(frames)
+
+
+def bench_world_model(report: BenchReport, world_model: WorldModel, steps: int = 200, repeats: int = 3) -> None:
+    """Per-env wrapper cost vs one batched encode + LSTM step for n_envs 1, 2, 8; encode images/s."""
+    section = "World-model wrapper cost per env step (1 torch thread, as in SubprocVecEnv workers)"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        frames = recorded_frames(8 * 4)
+        action = np.array([0.0, 0.5, 0.0], dtype=np.float32)
+        for n_envs in (1, 2, 8):
+            batch = frames[:n_envs]
+            actions = np.tile(action, (n_envs, 1))
+
+            def per_env(batch=batch) -> int:
+                states = [world_model.initial_state(1) for _ in batch]
+                zs = [world_model.encode(frame[None]) for frame in batch]
+                for _ in range(steps):
+                    for i, frame in enumerate(batch):
+                        states[i] = world_model.step(zs[i], action, states[i])
+                        zs[i] = world_model.encode(frame[None])
+                return steps * len(batch)
+
+            def batched(batch=batch, actions=actions) -> int:
+                state = world_model.initial_state(len(batch))
+                z = world_model.encode(batch)
+                for _ in range(steps):
+                    state = world_model.step(z, actions, state)
+                    z = world_model.encode(batch)
+                return steps * len(batch)
+
+            per_env_rate = _best_rate(per_env, repeats)
+            batched_rate = _best_rate(batched, repeats)
+            report.add(section, f"per-env wrapper, n_envs={n_envs}", 1e6 / per_env_rate, "us / env step")
+            report.add(
+                section,
+                f"VecWorldModel (batched), n_envs={n_envs}",
+                1e6 / batched_rate,
+                "us / env step",
+                f"{batched_rate / per_env_rate:.2f}x per-env",
+            )
+        section = "VAE encode (preprocessing included)"
+        for batch_size in (1, 32):
+            batch = frames[:batch_size]
+            rate = _best_rate(lambda batch=batch: sum(len(world_model.encode(batch)) for _ in range(20)), repeats)
+            report.add(section, f"encode, batch {batch_size}, 1 thread", rate, "images/s")
+    finally:
+        torch.set_num_threads(threads)
+
+
+def run_bench(sections: list[str] | None = None, quick: bool = False) -> BenchReport:
+    """
+    Run the benchmark sections (all by default) and return their rows.
+
+    :param sections: subset of :data:`SECTIONS` to run
+    :param quick: fewer steps and repeats (for a smoke run; figures are noisier)
+    """
+    report = BenchReport()
+    chosen = sections or list(SECTIONS)
+    for name in chosen:
+        SECTIONS[name](report, quick)
+    return report
+
+
+def _world_model_section(report: BenchReport, quick: bool) -> None:
+    bench_world_model(report, init_world_model(0), steps=20 if quick else 200, repeats=1 if quick else 3)
+
+
+SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {"world-model": _world_model_section}

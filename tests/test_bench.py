@@ -1,0 +1,13 @@
+"""`sb3-wm bench` runs and reports figures (their values are never asserted: timings belong to the bench)."""
+
+from sb3_worldmodel.bench import run_bench
+
+
+def test_bench_world_model_section_reports_every_row():
+    report = run_bench(["world-model"], quick=True)
+    names = [row.name for row in report.rows]
+    for n_envs in (1, 2, 8):
+        assert f"per-env wrapper, n_envs={n_envs}" in names
+        assert f"VecWorldModel (batched), n_envs={n_envs}" in names
+    assert all(row.value > 0 for row in report.rows)
+    assert "| measure | value | unit | note |" in report.to_markdown()
