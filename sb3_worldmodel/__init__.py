@@ -2,6 +2,8 @@
 
 __version__ = "0.1.0"
 
+from sb3_worldmodel import envs  # noqa: E402,F401  (registers sb3_worldmodel/CarRacingFast-v3)
+from sb3_worldmodel.envs import make_car_racing  # noqa: E402
 from sb3_worldmodel.errors import CheckpointError, UserError  # noqa: E402
 from sb3_worldmodel.mdrnn import MDRNN, gmm_nll, mdrnn_loss  # noqa: E402
 from sb3_worldmodel.vae import ConvVAE, vae_loss  # noqa: E402
@@ -21,6 +23,7 @@ __all__ = [
     "__version__",
     "gmm_nll",
     "init_world_model",
+    "make_car_racing",
     "mdrnn_loss",
     "vae_loss",
 ]
