@@ -146,8 +146,31 @@ def run_bench(sections: list[str] | None = None, quick: bool = False) -> BenchRe
     return report
 
 
+def bench_env(report: BenchReport, steps: int = 1000, repeats: int = 3) -> None:
+    """Stock vs fast CarRacing-v3 steps/s, interleaved (stock, fast, stock, ...) so drift hits both; medians."""
+    from sb3_worldmodel.envs import bench_env_steps
+
+    section = "CarRacing-v3 steps/s on one core (random actions)"
+    stock, fast = [], []
+    for repeat in range(repeats):
+        stock.append(bench_env_steps(False, steps, seed=repeat))
+        fast.append(bench_env_steps(True, steps, seed=repeat))
+    stock_rate, fast_rate = float(np.median(stock)), float(np.median(fast))
+    report.add(section, "gymnasium CarRacing-v3", stock_rate, "steps/s", f"median of {repeats}")
+    report.add(section, "fast CarRacing-v3 (pixel-identical)", fast_rate, "steps/s", f"median of {repeats}")
+    ratios = [f / s for f, s in zip(fast, stock, strict=True)]
+    report.add(section, "fast / stock", float(np.median(ratios)), "x", "median of the per-repeat ratios")
+
+
+def _env_section(report: BenchReport, quick: bool) -> None:
+    bench_env(report, steps=100 if quick else 1000, repeats=1 if quick else 5)
+
+
 def _world_model_section(report: BenchReport, quick: bool) -> None:
     bench_world_model(report, init_world_model(0), steps=20 if quick else 200, repeats=1 if quick else 3)
 
 
-SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {"world-model": _world_model_section}
+SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {
+    "env": _env_section,
+    "world-model": _world_model_section,
+}

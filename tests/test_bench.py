@@ -11,3 +11,9 @@ def test_bench_world_model_section_reports_every_row():
         assert f"VecWorldModel (batched), n_envs={n_envs}" in names
     assert all(row.value > 0 for row in report.rows)
     assert "| measure | value | unit | note |" in report.to_markdown()
+
+
+def test_bench_env_section_reports_the_ratio():
+    report = run_bench(["env"], quick=True)
+    ratio = [row for row in report.rows if row.name == "fast / stock"]
+    assert len(ratio) == 1 and ratio[0].value > 0
