@@ -7,3 +7,7 @@ class UserError(Exception):
 
 class CheckpointError(UserError, ValueError):
     """A checkpoint file that is missing, foreign, truncated, too new or does not match its config."""
+
+
+class NonFiniteLossError(UserError, FloatingPointError):
+    """Training met a NaN or infinite loss and stopped; the message names the epoch and batch."""
