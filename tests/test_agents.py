@@ -1,0 +1,195 @@
+"""PPO and DDPG with the paper's networks (world model and pixels), configs, schedules, noise and the agent folder."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from sb3_worldmodel.agents import (
+    ActionEmbeddingCritic,
+    DDPGConfig,
+    DecayingOUNoise,
+    GaussianActor,
+    PPOConfig,
+    StepDecaySchedule,
+    load_agent,
+    load_config,
+    make_raw_env,
+    train_agent,
+    wrap_pixels,
+)
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.evaluate import evaluate_agent
+from sb3_worldmodel.world_model import Preprocessing
+
+TRAIN_DIR = Path(__file__).resolve().parents[1] / "train" / "agents"
+# Short episodes, 2 in-process envs, a selection check every 100 steps on 2 episodes.
+SB3_TEST_CONFIG = {"max_episode_steps": 50, "eval_episodes": 2, "eval_every": 100, "vec_env": "dummy", "n_envs": 2}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_yaml_configs_are_the_paper_defaults():
+    for algo in ("cmaes", "ppo", "ddpg"):
+        config = load_config(algo, TRAIN_DIR / f"{algo}.yaml")
+        assert config == load_config(algo)
+    ppo = load_config("ppo")
+    assert (ppo.learning_rate, ppo.n_envs, ppo.n_steps, ppo.batch_size, ppo.n_epochs) == (1e-4, 16, 20, 5, 4)
+    assert (ppo.clip_range, ppo.clip_range_min, ppo.clip_range_decay, ppo.ent_coef) == (0.1, 0.01, 0.995, 0.005)
+    ddpg = load_config("ddpg")
+    assert (ddpg.buffer_size, ddpg.batch_size, ddpg.noise_scale, ddpg.noise_scale_min) == (100_000, 32, 1.0, 0.1)
+    cmaes = load_config("cmaes")
+    assert (cmaes.popsize, cmaes.trials, cmaes.sigma0) == (16, 1, 0.1)
+
+
+def test_config_overrides_and_errors(tmp_path):
+    path = tmp_path / "ppo.yaml"
+    path.write_text("algo: ppo\nlearning_rate: 3e-4\nn_envs: 4\npi_arch: [64, 64]\n")
+    config = load_config("ppo", path, n_envs=8, timesteps=None)
+    assert isinstance(config, PPOConfig)
+    assert config.learning_rate == 3e-4 and config.n_envs == 8 and config.pi_arch == [64, 64]
+    with pytest.raises(UserError, match="is a config for 'ppo', not 'ddpg'"):
+        load_config("ddpg", path)
+    path.write_text("n_env: 4\n")
+    with pytest.raises(UserError, match="unknown ppo setting.*n_env"):
+        load_config("ppo", path)
+    with pytest.raises(UserError, match="n_envs must be an integer"):
+        load_config("ppo", {"n_envs": "many"})
+    with pytest.raises(UserError, match="no such file"):
+        load_config("ppo", tmp_path / "missing.yaml")
+    with pytest.raises(UserError, match="PPO needs at least 2"):
+        load_config("ppo", {"batch_size": 1})
+    with pytest.raises(UserError, match="unknown algorithm 'sac'"):
+        load_config("sac")
+
+
+def test_clip_range_schedule_decays_per_update():
+    schedule = StepDecaySchedule(0.1, 0.01, 0.995, total_timesteps=320 * 1000, timesteps_per_update=320)
+
+    def after(updates: int) -> float:  # SB3's progress_remaining when the (updates+1)-th update runs
+        return schedule(1 - 320 * (updates + 1) / (320 * 1000))
+
+    assert after(0) == pytest.approx(0.1)
+    assert after(1) == pytest.approx(0.1 * 0.995)
+    assert after(10) == pytest.approx(0.1 * 0.995**10)
+    assert after(999) == pytest.approx(0.01)
+
+
+def test_noise_decays_after_each_episode():
+    noise = DecayingOUNoise(np.zeros(3), np.full(3, 0.2), scale=1.0, decay=0.5, min_scale=0.2)
+    noise.reset()  # SB3 resets at the start of learn(): no episode ran yet
+    assert noise.scale == 1.0
+    for expected in (0.5, 0.25, 0.2, 0.2):
+        noise()
+        noise.reset()
+        assert noise.scale == pytest.approx(expected)
+
+
+def test_pixel_wrappers():
+    env = wrap_pixels(make_raw_env(max_episode_steps=10))
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2, 64, 64) and obs.dtype == np.uint8 and env.observation_space.shape == (2, 64, 64)
+    frame, *_ = make_raw_env().reset(seed=0)
+    # the world model's resize first, then grayscale; the reset frame fills the stack
+    expected = cv2.cvtColor(Preprocessing()(frame), cv2.COLOR_RGB2GRAY)
+    np.testing.assert_array_equal(obs, np.stack([expected, expected]))
+
+
+def _episodes(path: Path) -> list[dict]:
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
+    out = tmp_path / "ppo"
+    train_agent("ppo", out, wm_path, config=SB3_TEST_CONFIG, timesteps=200, device="cpu", progress_bar=False)
+    info = json.loads((out / "agent.json").read_text())
+    assert info["algo"] == "ppo" and info["obs"] == "world_model" and info["status"] == "done"
+    assert info["world_model"]["sha256"] and info["env_id"] and info["versions"]["sb3_worldmodel"]
+    assert info["seeds"]["selection"] == [900_000, 900_001]
+    assert {"model.zip", "best_model.zip", "episodes.csv", "selection.csv", "tb"} <= {p.name for p in out.iterdir()}
+    episodes = _episodes(out / "episodes.csv")
+    assert len(episodes) == 4 and {e["length"] for e in episodes} == {"50"}  # 2 envs x 2 episodes of 50 steps
+
+    agent = load_agent(out)
+    policy = agent.policy.policy
+    assert [m.out_features for m in policy.mlp_extractor.policy_net if hasattr(m, "out_features")] == [256, 256]
+    assert [m.out_features for m in policy.mlp_extractor.value_net if hasattr(m, "out_features")] == [1024, 1024]
+    assert policy.pi_features_extractor.linear[0].in_features == 288
+    assert agent.policy.clip_range(1 - 40 / 200) == pytest.approx(0.1)
+
+    # The data-collection contract: wrap a raw env, predict.
+    env = agent.wrap_env(make_raw_env(max_episode_steps=5))
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs, deterministic=True)
+    assert action.shape == (3,) and env.action_space.contains(action.astype(np.float32))
+
+    # Rerunning with more timesteps resumes from the last checkpoint.
+    train_agent("ppo", out, wm_path, config=SB3_TEST_CONFIG, timesteps=320, device="cpu", progress_bar=False)
+    assert json.loads((out / "agent.json").read_text())["progress"]["timesteps"] == 320
+    assert len(_episodes(out / "episodes.csv")) == len(episodes) + 2
+
+    result = evaluate_agent(out, episodes=2, workers=0, max_episode_steps=50)
+    assert len(result.returns) == 2 and all(length == 50 for length in result.lengths)
+
+
+def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_path):
+    out = tmp_path / "ddpg"
+    config = {**SB3_TEST_CONFIG, "learning_starts": 50}
+    train_agent("ddpg", out, wm_path, config=config, timesteps=150, device="cpu", progress_bar=False)
+    agent = load_agent(out, which="last")
+    policy = agent.policy.policy
+    assert isinstance(policy.actor, GaussianActor) and isinstance(policy.critic, ActionEmbeddingCritic)
+    assert policy.critic.n_critics == 1 and policy.critic.action_net0[0].out_features == 512
+    assert policy.critic.qf0[0][0].in_features == 512 + 512
+    assert agent.policy.action_noise is not None
+
+    obs = torch.as_tensor(np.random.default_rng(0).normal(size=(4, 288)), dtype=torch.float32)
+    torch.manual_seed(0)
+    sampled = policy.actor(obs, deterministic=False)
+    mean = policy.actor(obs, deterministic=True)
+    assert not torch.equal(sampled, mean) and torch.equal(mean, policy.actor(obs, deterministic=True))
+
+    result = evaluate_agent(out, episodes=2, workers=0, max_episode_steps=50)
+    assert len(result.returns) == 2 and isinstance(DDPGConfig(), DDPGConfig)
+
+
+def test_pixel_ppo_trains_and_evaluates(tmp_path):
+    out = tmp_path / "ppo-pixels"
+    config = {**SB3_TEST_CONFIG, "eval_every": 40, "batch_size": 10}
+    train_agent("ppo", out, pixels=True, config=config, timesteps=80, device="cpu", progress_bar=False)
+    info = json.loads((out / "agent.json").read_text())
+    assert info["obs"] == "pixels" and info["world_model"] is None and info["pixels"]["frame_stack"] == 2
+    agent = load_agent(out)
+    assert agent.policy.observation_space.shape == (2, 64, 64)
+    convs = [m for m in agent.policy.policy.pi_features_extractor.cnn if isinstance(m, torch.nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [32, 64, 128, 256]
+    result = evaluate_agent(out, episodes=1, workers=0, max_episode_steps=30)
+    assert result.lengths == [30]
+
+
+def test_training_input_errors(wm_path, tmp_path):
+    with pytest.raises(UserError, match="either a world model"):
+        train_agent("ppo", tmp_path / "a")
+    with pytest.raises(UserError, match="either a world model"):
+        train_agent("ppo", tmp_path / "a", wm_path, pixels=True)
+    with pytest.raises(UserError, match="no such file"):
+        train_agent("ppo", tmp_path / "a", tmp_path / "missing.pt")
+    with pytest.raises(UserError, match="unknown algorithm"):
+        train_agent("sac", tmp_path / "a", wm_path)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "something").write_text("x")
+    with pytest.raises(UserError, match="not empty and holds no agent.json"):
+        train_agent("ppo", tmp_path / "full", wm_path, config=SB3_TEST_CONFIG)

@@ -1,0 +1,143 @@
+"""The linear controller and its CMA-ES training: parameters, squashing, parallel and resumed runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_worldmodel import cli
+from sb3_worldmodel.agents import SEED_LIMIT, TRAIN_SEED_BASE, make_raw_env, train_agent
+from sb3_worldmodel.controller import LinearController, generation_seeds, squash_actions
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.evaluate import evaluate_agent
+from sb3_worldmodel.wrappers import WorldModelObsWrapper
+
+# Short episodes and a wide search (so that candidates differ even on an untrained world model).
+CMAES_TEST_CONFIG = {"max_episode_steps": 50, "eval_episodes": 2, "eval_every": 1, "sigma0": 1.0, "popsize": 4}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_parameters_and_squashing():
+    assert LinearController.n_params(288, 3) == 867
+    params = np.random.default_rng(0).normal(size=867)
+    controller = LinearController.from_params(params)
+    np.testing.assert_array_equal(controller.params, params)
+    assert controller.weight.shape == (3, 288) and controller.bias.shape == (3,)
+
+    raw = np.array([[-50.0, -50.0, -50.0], [0.0, 0.0, 0.0], [50.0, 50.0, 50.0]])
+    np.testing.assert_allclose(squash_actions(raw), [[-1, 0, 0], [0, 0.5, 0.5], [1, 1, 1]])
+
+    obs = np.random.default_rng(1).normal(size=(5, 288)).astype(np.float32)
+    actions, state = controller.predict(obs, deterministic=True)
+    assert state is None and actions.shape == (5, 3) and actions.dtype == np.float32
+    single, _ = controller.predict(obs[0])
+    np.testing.assert_array_equal(single, actions[0])
+    assert np.all(actions[:, 0] >= -1) and np.all(actions[:, 1:] >= 0) and np.all(actions <= 1)
+    with pytest.raises(AssertionError, match="expected observations of shape"):
+        controller.predict(np.zeros(10))
+
+
+def test_save_load(tmp_path):
+    controller = LinearController.from_params(np.arange(867, dtype=np.float64) / 867)
+    controller.save(tmp_path / "controller.npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["controller.npz"]  # no temporary or ".npz.npz" left
+    np.testing.assert_array_equal(LinearController.load(tmp_path / "controller.npz").params, controller.params)
+    with pytest.raises(UserError, match="no such file"):
+        LinearController.load(tmp_path / "missing.npz")
+    (tmp_path / "bad.npz").write_text("not numpy")
+    with pytest.raises(UserError, match="not a controller file"):
+        LinearController.load(tmp_path / "bad.npz")
+
+
+def test_sb3_evaluate_policy_works_on_controller(wm_path):
+    env = DummyVecEnv([lambda: Monitor(WorldModelObsWrapper(make_raw_env(max_episode_steps=20), wm_path))])
+    controller = LinearController.from_params(np.zeros(867))
+    mean, _ = evaluate_policy(controller, env, n_eval_episodes=1)
+    assert np.isfinite(mean)
+
+
+def test_generation_seeds_are_deterministic_and_in_the_training_range():
+    assert generation_seeds(3, 7, 4) == generation_seeds(3, 7, 4)
+    assert generation_seeds(3, 7, 4) != generation_seeds(3, 8, 4)
+    assert generation_seeds(3, 7, 4) != generation_seeds(4, 7, 4)
+    assert all(TRAIN_SEED_BASE <= s < SEED_LIMIT for s in generation_seeds(0, 0, 100))
+
+
+def _read_csv(path):
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def test_cmaes_parallel_run_equals_resumed_serial_run(wm_path, tmp_path):
+    """An uninterrupted run in 2 worker processes == a run stopped after generation 1 and resumed, in-process."""
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    train_agent("cmaes", whole, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=2, progress_bar=False)
+    train_agent("cmaes", resumed, wm_path, config=CMAES_TEST_CONFIG, generations=1, workers=0, progress_bar=False)
+    assert len(_read_csv(resumed / "generations.csv")) == 1
+    np.random.seed(12345)  # the ES must not depend on numpy's global generator
+    train_agent("cmaes", resumed, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=0, progress_bar=False)
+
+    keys = ("generation", "best", "mean", "worst", "sigma")
+    rows_whole, rows_resumed = _read_csv(whole / "generations.csv"), _read_csv(resumed / "generations.csv")
+    assert [[r[k] for k in keys] for r in rows_whole] == [[r[k] for k in keys] for r in rows_resumed]
+    assert len(rows_whole) == 2 and float(rows_whole[0]["best"]) != float(rows_whole[0]["worst"])
+    assert _read_csv(whole / "selection.csv") == _read_csv(resumed / "selection.csv")
+    for name in ("controller.npz", "best_model.npz", "best_candidate.npz"):
+        np.testing.assert_array_equal(
+            LinearController.load(whole / name).params, LinearController.load(resumed / name).params
+        )
+
+    info = json.loads((whole / "agent.json").read_text())
+    assert info["algo"] == "cmaes" and info["obs"] == "world_model" and info["status"] == "done"
+    assert info["world_model"]["sha256"] and info["controller"]["n_params"] == 867
+    assert info["progress"]["generations"] == 2 and info["config"]["popsize"] == 4
+    assert info["env_frames"] == 2 * 4 * 50 + 2 * 2 * 50  # candidates' and selection episodes' steps
+    assert {"es_state.pkl", "tb", "agent.json"} <= {p.name for p in whole.iterdir()}
+
+    # Rerunning a finished run is a no-op; the folder evaluates.
+    train_agent("cmaes", whole, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=0, progress_bar=False)
+    assert len(_read_csv(whole / "generations.csv")) == 2
+    result = evaluate_agent(whole, episodes=2, workers=0, max_episode_steps=50)
+    assert len(result.returns) == 2 and result.seeds == [1_000_000, 1_000_001]
+
+
+def test_cmaes_refuses_to_resume_with_other_settings(wm_path, tmp_path):
+    config = {**CMAES_TEST_CONFIG, "popsize": 2, "eval_episodes": 1}
+    train_agent("cmaes", tmp_path / "run", wm_path, config=config, generations=1, workers=0, progress_bar=False)
+    with pytest.raises(UserError, match="popsize 2, not 3; rerun with the same popsize"):
+        train_agent(
+            "cmaes", tmp_path / "run", wm_path, config=config, generations=2, popsize=3, workers=0, progress_bar=False
+        )
+    with pytest.raises(UserError, match="holds a cmaes agent on world_model, not ppo"):
+        train_agent("ppo", tmp_path / "run", wm_path, config={"vec_env": "dummy"}, progress_bar=False)
+
+
+def test_cmaes_needs_a_world_model(tmp_path):
+    with pytest.raises(UserError, match="cmaes needs --wm"):
+        train_agent("cmaes", tmp_path / "run", pixels=True)
+
+
+def test_cli_train(wm_path, tmp_path, capsys):
+    config = tmp_path / "cmaes.yaml"
+    config.write_text("algo: cmaes\npopsize: 2\nsigma0: 1.0\neval_episodes: 1\n")
+    out = tmp_path / "agent"
+    argv = ["train", "cmaes", "--wm", wm_path, "--out", str(out), "--config", str(config), "--generations", "1"]
+    cli.main([*argv, "--workers", "0", "--max-steps", "20", "--seed", "3", "--no-progress"])
+    assert f"sb3-wm evaluate {out}" in capsys.readouterr().out
+    info = json.loads((out / "agent.json").read_text())
+    assert info["seed"] == 3 and info["config"]["popsize"] == 2 and info["config"]["max_episode_steps"] == 20
+    assert info["config"]["generations"] == 1 and info["status"] == "done"

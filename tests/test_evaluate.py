@@ -1,0 +1,138 @@
+"""`sb3-wm evaluate`: fixed seeds, parallel == serial, JSON and video output, and clear errors on bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from sb3_worldmodel import cli
+from sb3_worldmodel.agents import load_agent, train_agent
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.evaluate import AgentSpec, EpisodeRunner, evaluate_agent, evaluate_folder
+from sb3_worldmodel.world_model import init_world_model
+
+STEPS = 40  # episode length of every evaluation here
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def ppo_dir(wm_path, tmp_path_factory):
+    """A tiny PPO agent on the untrained world model."""
+    out = tmp_path_factory.mktemp("agents") / "ppo"
+    config = {"max_episode_steps": 20, "eval_episodes": 1, "eval_every": 40, "vec_env": "dummy", "n_envs": 2}
+    train_agent("ppo", out, wm_path, config=config, timesteps=40, device="cpu", progress_bar=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cmaes_dir(tmp_path_factory):
+    """A tiny CMA-ES agent with its own world-model file (the hash test changes it)."""
+    root = tmp_path_factory.mktemp("cmaes")
+    init_world_model(seed=0).save(root / "world_model.pt")
+    config = {"max_episode_steps": 20, "eval_episodes": 1, "popsize": 2, "sigma0": 1.0}
+    train_agent("cmaes", root / "agent", root / "world_model.pt", config=config, generations=1, workers=0)
+    return root / "agent"
+
+
+def test_same_seed_same_evaluation(ppo_dir):
+    first = evaluate_agent(ppo_dir, episodes=3, seed=7, workers=0, max_episode_steps=STEPS)
+    second = evaluate_agent(ppo_dir, episodes=3, seed=7, workers=0, max_episode_steps=STEPS)
+    assert first.seeds == [7, 8, 9] and first.returns == second.returns and first.lengths == second.lengths
+    assert first.mean == pytest.approx(np.mean(first.returns)) and first.min <= first.mean <= first.max
+
+
+def test_parallel_equals_serial(ppo_dir):
+    serial = evaluate_agent(ppo_dir, episodes=3, workers=0, max_episode_steps=STEPS)
+    serial_stochastic = evaluate_agent(ppo_dir, episodes=3, workers=0, deterministic=False, max_episode_steps=STEPS)
+    agent = load_agent(ppo_dir)
+    obs, _ = agent.make_env(max_episode_steps=STEPS).reset(seed=0)
+    assert not np.array_equal(agent.predict(obs, deterministic=False)[0], agent.predict(obs, deterministic=True)[0])
+    spec = AgentSpec(str(ppo_dir), "best", max_episode_steps=STEPS)
+    with EpisodeRunner(spec, workers=2) as runner:  # one pool for both modes: workers load the agent once
+        returns, lengths = runner.run(serial.seeds, deterministic=True)
+        stochastic, _ = runner.run(serial.seeds, deterministic=False)
+    assert returns.tolist() == serial.returns and lengths.tolist() == serial.lengths
+    assert stochastic.tolist() == serial_stochastic.returns
+
+
+def test_cli_writes_json_and_video(cmaes_dir, tmp_path, capsys):
+    videos = tmp_path / "videos"
+    cli.main(
+        ["evaluate", str(cmaes_dir), "--episodes", "2", "--workers", "0", "--max-steps", "15", "--video", str(videos)]
+    )
+    out = capsys.readouterr().out
+    assert "±" in out and "min" in out and "max" in out
+    data = json.loads((cmaes_dir / "eval.json").read_text())
+    assert data["seeds"] == [1_000_000, 1_000_001] and len(data["returns"]) == 2 and data["lengths"] == [15, 15]
+    assert data["algo"] == "cmaes" and data["mean"] == pytest.approx(np.mean(data["returns"]))
+    video = cv2.VideoCapture(str(videos / "episode-1000000.mp4"))
+    frames = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
+    video.release()
+    assert frames == 16  # the reset frame and one per step
+    assert sorted(p.name for p in videos.iterdir()) == ["episode-1000000.mp4"]
+
+
+def test_evaluate_folder_writes_where_asked(cmaes_dir, tmp_path):
+    result, path = evaluate_folder(cmaes_dir, episodes=1, workers=0, out=tmp_path / "r.json", max_episode_steps=10)
+    assert path == tmp_path / "r.json" and json.loads(path.read_text())["returns"] == result.returns
+
+
+def _cli_error(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    return err
+
+
+def test_bad_inputs(cmaes_dir, wm_path, tmp_path, capsys):
+    err = _cli_error(["evaluate", str(cmaes_dir), "--episodes", "0"], capsys)
+    assert err == "sb3-wm evaluate: error: --episodes must be a positive number of episodes, got 0"
+    err = _cli_error(["evaluate", str(tmp_path / "nowhere")], capsys)
+    assert err.endswith("nowhere': no such folder") and "\n" not in err
+    (tmp_path / "empty").mkdir()
+    err = _cli_error(["evaluate", str(tmp_path / "empty")], capsys)
+    assert "no agent.json" in err and "\n" not in err
+
+    broken = tmp_path / "broken"
+    shutil.copytree(cmaes_dir, broken)
+    (broken / "best_model.npz").unlink()
+    err = _cli_error(["evaluate", str(broken), "--workers", "0"], capsys)
+    assert "best_model.npz is missing" in err and "\n" not in err
+    (broken / "agent.json").write_text("{not json")
+    assert "agent.json is unreadable" in _cli_error(["evaluate", str(broken)], capsys)
+
+    err = _cli_error(["train", "sac", "--wm", wm_path, "--out", str(tmp_path / "x")], capsys)
+    assert "invalid choice: 'sac'" in err
+    err = _cli_error(["train", "cmaes", "--wm", wm_path, "--out", str(tmp_path / "x"), "--timesteps", "5"], capsys)
+    assert err == "sb3-wm train: error: --timesteps is for ppo/ddpg, not cmaes"
+    err = _cli_error(["train", "cmaes", "--pixels", "--out", str(tmp_path / "x")], capsys)
+    assert err.startswith("sb3-wm train: error: cmaes needs --wm")
+    err = _cli_error(["train", "ppo", "--wm", str(tmp_path / "no.pt"), "--out", str(tmp_path / "x")], capsys)
+    assert err.endswith("no.pt': no such file")
+    with pytest.raises(UserError, match="workers must be >= 0"):
+        evaluate_agent(cmaes_dir, episodes=1, workers=-1)
+
+
+def test_moved_run_folder_and_changed_world_model(cmaes_dir, tmp_path, capsys):
+    moved = tmp_path / "moved"
+    shutil.copytree(cmaes_dir.parent, moved)  # the agent finds the world model by its relative path
+    cli.main(["evaluate", str(moved / "agent"), "--episodes", "1", "--workers", "0", "--max-steps", "5"])
+    assert "warning" not in capsys.readouterr().err
+    init_world_model(seed=1).save(moved / "world_model.pt")  # same shapes, other weights: another hash
+    cli.main(["evaluate", str(moved / "agent"), "--episodes", "1", "--workers", "0", "--max-steps", "5"])
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1
+    assert warnings[0].startswith("sb3-wm evaluate: warning: world model") and "changed since agent" in warnings[0]
