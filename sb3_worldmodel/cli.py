@@ -13,7 +13,12 @@ Handler = Callable[[argparse.Namespace], None]
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows every flag's default and keeps the description's line breaks."""
+    """Shows every flag's default (unless the help names it, or there is none) and keeps line breaks."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in (action.help or ""):
+            return action.help or ""
+        return super()._get_help_string(action)
 
 
 def _add(subparsers, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
@@ -88,7 +93,483 @@ def _register_bench(subparsers) -> None:
     parser.add_argument("--out", help="also write the markdown table to this file")
 
 
-REGISTRARS = [_register_init_wm, _register_info, _register_bench]
+# --- train / evaluate ------------------------------------------------------------------------------------------
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+class _one_line_warnings:
+    """Print warnings (e.g. a changed world model) as one ``sb3-wm CMD: warning: ...`` line each."""
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+
+    def __enter__(self) -> None:
+        import warnings
+
+        self._catcher = warnings.catch_warnings()
+        self._catcher.__enter__()
+
+        def show(message, category, filename, lineno, file=None, line=None) -> None:
+            print(f"sb3-wm {self.command}: warning: {message}", file=sys.stderr)
+
+        warnings.showwarning = show
+
+    def __exit__(self, *exc_info) -> None:
+        self._catcher.__exit__(*exc_info)
+
+
+def _train(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.agents import train_agent
+
+    per_algo = {
+        "timesteps": ("ppo", "ddpg"),
+        "n_envs": ("ppo", "ddpg"),
+        "generations": ("cmaes",),
+        "popsize": ("cmaes",),
+        "trials": ("cmaes",),
+        "workers": ("cmaes",),
+    }
+    for name, algos in per_algo.items():
+        if getattr(args, name) is not None and args.algo not in algos:
+            flag = "--" + name.replace("_", "-")
+            raise UserError(f"{flag} is for {'/'.join(algos)}, not {args.algo}")
+    overrides = {
+        name: getattr(args, name)
+        for name in (
+            "timesteps",
+            "generations",
+            "n_envs",
+            "eval_every",
+            "eval_episodes",
+            "popsize",
+            "trials",
+            "workers",
+        )
+    }
+    overrides["max_episode_steps"] = args.max_steps
+    if args.stock_env:
+        overrides["fast_env"] = False
+    with _one_line_warnings("train"):
+        out = train_agent(
+            args.algo,
+            args.out,
+            world_model=args.wm,
+            pixels=args.pixels,
+            config=args.config,
+            seed=args.seed,
+            device=args.device,
+            progress_bar=not args.no_progress,
+            **overrides,
+        )
+    print(f"agent in {out}; evaluate it with: sb3-wm evaluate {out}")
+
+
+def _register_train(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "train",
+        "Train a CMA-ES controller, PPO or DDPG agent on world-model observations (or PPO/DDPG on pixels) into an "
+        "agent folder; rerun the same command to resume.",
+        _train,
+    )
+    parser.add_argument("algo", choices=["cmaes", "ppo", "ddpg"], help="algorithm")
+    obs = parser.add_mutually_exclusive_group(required=True)
+    obs.add_argument("--wm", metavar="FILE", help="world-model checkpoint: agents read its [z, h] observations")
+    obs.add_argument(
+        "--pixels", action="store_true", help="pixel baseline: 2 stacked 64x64 grayscale frames (ppo, ddpg)"
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="agent folder to write (or resume)")
+    parser.add_argument(
+        "--timesteps",
+        type=positive_int,
+        metavar="N",
+        help="ppo/ddpg: total env steps; None: the config's (paper: 250000 ppo, 500000 ddpg)",
+    )
+    parser.add_argument(
+        "--generations",
+        type=positive_int,
+        metavar="G",
+        help="cmaes: generations to run; None: the config's (paper: 250)",
+    )
+    parser.add_argument(
+        "--n-envs", type=positive_int, metavar="E", help="ppo/ddpg: parallel envs; None: the config's (paper: 16)"
+    )
+    parser.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
+    parser.add_argument(
+        "--config", metavar="FILE", help="YAML config over the paper's defaults (see train/agents/*.yaml)"
+    )
+    parser.add_argument(
+        "--eval-every",
+        type=positive_int,
+        metavar="K",
+        help="model selection every K timesteps (cmaes: generations); None: the config's",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        metavar="N",
+        help="episodes per model-selection check; None: the config's (paper: 10)",
+    )
+    parser.add_argument(
+        "--max-steps",
+        type=positive_int,
+        metavar="T",
+        help="cut training episodes after T steps; None: CarRacing's 1000",
+    )
+    parser.add_argument(
+        "--stock-env", action="store_true", help="gymnasium's CarRacing-v3 instead of the fast pixel-identical one"
+    )
+    parser.add_argument("--device", default="auto", help="torch device of networks and world model (auto: CUDA if any)")
+    parser.add_argument(
+        "--popsize", type=positive_int, help="cmaes: candidates per generation; None: the config's (paper: 16)"
+    )
+    parser.add_argument("--trials", type=positive_int, help="cmaes: episodes per candidate; None: the config's (1)")
+    parser.add_argument(
+        "--workers",
+        type=_non_negative_int,
+        help="cmaes: worker processes scoring candidates; None: one per core, 0: in-process",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress display")
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.evaluate import evaluate_folder
+
+    with _one_line_warnings("evaluate"):
+        result, path = evaluate_folder(
+            args.agent_dir,
+            episodes=args.episodes,
+            seed=args.seed,
+            workers=args.workers,
+            video_dir=args.video,
+            video_episodes=args.video_episodes,
+            deterministic=not args.stochastic,
+            out=args.out,
+            which=args.which,
+            max_episode_steps=args.max_steps,
+        )
+    print(f"{args.agent_dir} ({result.extra['algo']}, {result.extra['obs']}, {args.which}): {result.summary()}")
+    print(f"wrote {path}")
+    for video in result.extra.get("videos", []):
+        print(f"wrote {video}")
+
+
+def _register_evaluate(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "evaluate",
+        "Evaluate an agent folder on N fixed seeds (S .. S+N-1): mean ± std, per-episode returns to JSON.",
+        _evaluate,
+    )
+    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`")
+    parser.add_argument("--episodes", type=int, default=100, help="number of episodes")
+    parser.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=1_000_000,  # sb3_worldmodel.agents.EVAL_SEED (not imported here: `sb3-wm --help` stays fast)
+        help="first episode seed (the default range is disjoint from training, selection and collection seeds)",
+    )
+    parser.add_argument("--workers", type=_non_negative_int, help="worker processes; None: one per core, 0: in-process")
+    parser.add_argument("--video", metavar="DIR", help="write mp4 videos of the first episode(s) there")
+    parser.add_argument("--video-episodes", type=_non_negative_int, default=1, help="episodes to film with --video")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of acting deterministically")
+    parser.add_argument("--out", metavar="FILE", help="results JSON; None: AGENT_DIR/eval.json")
+    parser.add_argument("--which", choices=["best", "last"], default="best", help="model: selection winner or last")
+    parser.add_argument(
+        "--max-steps", type=positive_int, metavar="T", help="cut episodes after T steps; None: CarRacing's 1000"
+    )
+
+
+# --- collect / train-vae / train-mdrnn -------------------------------------------------------------------------
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return value
+
+
+def _collect(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.data import CollectConfig, RolloutWorkerError, collect_rollouts
+
+    config = CollectConfig(
+        out=args.out,
+        rollouts=args.rollouts,
+        workers=args.workers,
+        policy=args.policy,
+        noise=args.noise,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        stock_env=args.stock_env,
+        progress=not args.no_progress,
+    )
+    try:
+        with _one_line_warnings("collect"):
+            summary = collect_rollouts(config)
+    except RolloutWorkerError as exc:  # a bug or a crash, not a user error: the worker's traceback helps
+        print(f"sb3-wm collect: error: {exc}\n{exc.worker_traceback}", file=sys.stderr)
+        print("sb3-wm collect: the rollouts already written are kept; run the same command to resume", file=sys.stderr)
+        sys.exit(1)
+    print(summary)
+
+
+def _register_collect(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "collect",
+        "Collect CarRacing-v3 rollouts (frames resized to 64x64, actions, rewards) into a folder, one .npz each; "
+        "rerun the same command to resume.",
+        _collect,
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="rollout folder to write (or add to)")
+    parser.add_argument(
+        "--rollouts", required=True, type=positive_int, metavar="N", help="rollouts; rollout i uses seed S + i"
+    )
+    parser.add_argument("--workers", type=positive_int, metavar="W", help="worker processes; None: one per CPU core")
+    parser.add_argument(
+        "--policy",
+        default="brownian",
+        metavar="brownian|AGENT_DIR",
+        help="brownian: the paper's random agent (a random walk in the action box); or an agent folder "
+        "from `sb3-wm train`, acting deterministically",
+    )
+    parser.add_argument(
+        "--noise",
+        type=_non_negative_float,
+        metavar="SIGMA",
+        help="brownian: std of each random-walk step (None: sqrt(1/50)); agent: std of Gaussian noise added to "
+        "its actions (None: 0)",
+    )
+    parser.add_argument(
+        "--max-steps", type=positive_int, metavar="T", help="cut rollouts after T steps; None: CarRacing's 1000"
+    )
+    parser.add_argument("--seed", type=_non_negative_int, default=0, metavar="S", help="seed of the first rollout")
+    parser.add_argument(
+        "--stock-env", action="store_true", help="gymnasium's CarRacing-v3 instead of the fast pixel-identical one"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _print_training_result(result, what: str) -> None:
+    import math
+
+    best = "training" if not result.history or math.isnan(result.history[-1].get("val_loss", math.nan)) else "val"
+    print(
+        f"{what} in {result.checkpoint} (best epoch {result.best_epoch} of {result.epochs}, {best} loss "
+        f"{result.best_loss:.4g}); last epoch in {result.last_checkpoint}"
+        + (f"; skipped {result.skipped_files} unreadable rollout file(s)" if result.skipped_files else "")
+    )
+
+
+def _add_training_flags(parser: argparse.ArgumentParser, epochs: int, batch_size: int, lr: float) -> None:
+    parser.add_argument(
+        "--data", required=True, nargs="+", metavar="DIR", help="rollout folder(s) written by `sb3-wm collect`"
+    )
+    parser.add_argument("--epochs", type=positive_int, default=epochs, metavar="E", help="total epochs")
+    parser.add_argument("--batch-size", type=positive_int, default=batch_size, metavar="B", help="batch size")
+    parser.add_argument("--lr", type=_positive_float, default=lr, help="Adam learning rate")
+    parser.add_argument("--device", default="auto", help="torch device (auto: CUDA when available)")
+    parser.add_argument(
+        "--val-fraction",
+        type=_fraction,
+        default=0.05,
+        help="fraction of whole rollouts held out for validation (0: none, the best is by training loss)",
+    )
+    parser.add_argument("--seed", type=_non_negative_int, default=0, metavar="S", help="seed (init, shuffling, split)")
+    parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard scalars")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars or per-epoch lines")
+
+
+def _train_vae(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.vae import VAETrainConfig, train_vae
+
+    config = VAETrainConfig(
+        data=args.data,
+        out=args.out,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        device=args.device,
+        val_fraction=args.val_fraction,
+        max_frames=args.max_frames,
+        max_val_frames=args.max_val_frames,
+        seed=args.seed,
+        kl_tolerance=args.kl_tolerance,
+        chunk_rollouts=args.chunk_rollouts,
+        progress=not args.no_progress,
+        tensorboard=not args.no_tensorboard,
+    )
+    with _one_line_warnings("train-vae"):
+        result = train_vae(config)
+    _print_training_result(result, "VAE")
+
+
+def _register_train_vae(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "train-vae",
+        "Train the VAE on the frames of rollout folders; keeps the best epoch by validation loss, writes "
+        "<out>.last.pt, .csv, .tb/ and .recon.png beside it; rerun the same command to resume.",
+        _train_vae,
+    )
+    parser.add_argument("--out", required=True, metavar="FILE", help="VAE checkpoint to write (the best epoch)")
+    _add_training_flags(parser, epochs=10, batch_size=100, lr=1e-4)
+    parser.add_argument(
+        "--max-frames", type=positive_int, metavar="N", help="train on at most N frames per epoch; None: all"
+    )
+    parser.add_argument(
+        "--max-val-frames", type=positive_int, default=10_000, metavar="N", help="validate on at most N frames"
+    )
+    parser.add_argument(
+        "--kl-tolerance", type=_non_negative_float, default=0.5, help="free bits: KL floor per latent dimension"
+    )
+    parser.add_argument(
+        "--chunk-rollouts",
+        type=positive_int,
+        default=16,
+        metavar="K",
+        help="rollouts loaded and shuffled together (memory: ~12 MB per 1000-step rollout, x2 with prefetch)",
+    )
+
+
+def _train_mdrnn(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.mdrnn import MDRNNTrainConfig, train_mdrnn
+
+    config = MDRNNTrainConfig(
+        data=args.data,
+        vae=args.vae,
+        out=args.out,
+        epochs=args.epochs,
+        seq_len=args.seq_len,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        device=args.device,
+        val_fraction=args.val_fraction,
+        max_sequences=args.max_sequences,
+        max_val_sequences=args.max_val_sequences,
+        seed=args.seed,
+        reward_weight=args.reward_weight,
+        done_weight=args.done_weight,
+        max_grad_norm=args.max_grad_norm,
+        progress=not args.no_progress,
+        tensorboard=not args.no_tensorboard,
+    )
+    with _one_line_warnings("train-mdrnn"):
+        result = train_mdrnn(config)
+    _print_training_result(result, "world model")
+
+
+def _register_train_mdrnn(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "train-mdrnn",
+        "Train the MDN-RNN on VAE-encoded rollouts (encodings cached beside the data) and write the world model "
+        "(VAE + MDRNN) that WorldModelObsWrapper loads; rerun the same command to resume.",
+        _train_mdrnn,
+    )
+    parser.add_argument("--vae", required=True, metavar="FILE", help="VAE checkpoint from `sb3-wm train-vae`")
+    parser.add_argument("--out", required=True, metavar="FILE", help="world-model checkpoint to write (the best)")
+    _add_training_flags(parser, epochs=20, batch_size=16, lr=1e-3)
+    parser.add_argument("--seq-len", type=positive_int, default=32, metavar="L", help="steps per training sequence")
+    parser.add_argument(
+        "--max-sequences", type=positive_int, metavar="N", help="train on at most N sequences per epoch; None: all"
+    )
+    parser.add_argument(
+        "--max-val-sequences", type=positive_int, default=2_000, metavar="N", help="validate on at most N sequences"
+    )
+    parser.add_argument("--reward-weight", type=_non_negative_float, default=1.0, help="weight of the reward MSE")
+    parser.add_argument("--done-weight", type=_non_negative_float, default=1.0, help="weight of the done BCE")
+    parser.add_argument(
+        "--max-grad-norm", type=_positive_float, metavar="G", help="clip the gradient norm to G; None: no clipping"
+    )
+
+
+# --- pipeline / report -----------------------------------------------------------------------------------------
+def _experiment_list(text: str) -> list[int]:
+    try:
+        numbers = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated experiment numbers like 1,2,5, got {text!r}"
+        ) from None
+    if not numbers or any(n < 1 or n > 6 for n in numbers):
+        raise argparse.ArgumentTypeError(f"experiments are numbered 1 to 6, got {text!r}")
+    return numbers
+
+
+def _pipeline(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.pipeline import run_pipeline
+
+    run_pipeline(args.preset, args.config, args.out, args.experiments, progress=not args.no_progress)
+
+
+def _register_pipeline(subparsers) -> None:
+    from sb3_worldmodel.pipeline import PRESETS
+
+    parser = _add(
+        subparsers,
+        "pipeline",
+        "Run Experiments 1-6 end to end: collect -> train-vae -> train-mdrnn -> agents -> evaluate for WM1, then\n"
+        "iteration 2 (WM1 controller + random rollouts -> WM2 -> agents -> evaluate), then the report.\n"
+        "Completed stages are skipped, so the same command resumes a killed run.",
+        _pipeline,
+    )
+    parser.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default="quick",
+        help="sizes: smoke (tests, ~3 min), quick (~15 min), cpu (~90 min on 2 cores), full (the paper's scale)",
+    )
+    parser.add_argument("--config", help="YAML file whose settings override the preset's (see train/presets/)")
+    parser.add_argument("--out", help="run folder (default: runs/PRESET)")
+    parser.add_argument(
+        "--experiments", type=_experiment_list, help="comma-separated subset, e.g. 1,2,5 (default: the preset's)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
+
+
+def _report(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.report import write_report
+
+    print(f"wrote {write_report(args.run_dir)}")
+
+
+def _register_report(subparsers) -> None:
+    parser = _add(
+        subparsers, "report", "Write RUN_DIR/report.md: Table I beside the paper's, Figs. 4-5, time per stage.", _report
+    )
+    parser.add_argument("run_dir", help="a run folder written by sb3-wm pipeline")
+
+
+REGISTRARS = [
+    _register_init_wm,
+    _register_info,
+    _register_bench,
+    _register_train,
+    _register_evaluate,
+    _register_collect,
+    _register_train_vae,
+    _register_train_mdrnn,
+    _register_pipeline,
+    _register_report,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,360 @@
+"""
+`sb3-wm pipeline`: Experiments 1-6 of the paper end to end, one resumable stage at a time.
+
+collect (random) -> train-vae -> train-mdrnn = WM1 -> agents -> evaluate; iteration 2: collect (WM1 CMA-ES
+controller + random) -> train-vae -> train-mdrnn = WM2 -> agents -> evaluate; then the report. Each stage writes
+``RUN_DIR/stages/NAME.json`` when it completes; a stage with that record is skipped, so a killed pipeline resumes
+where it stopped (and the stage that was cut off resumes inside, since every stage's command does).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_worldmodel.checkpoint import atomic_write
+from sb3_worldmodel.errors import UserError
+
+TRAIN_DIR = Path(__file__).resolve().parents[1] / "train"
+PRESETS = ("smoke", "quick", "cpu", "full")
+WM1_SEED, WM2_RANDOM_SEED, WM2_POLICY_SEED = 0, 200_000, 300_000
+"""First rollout seed of each data set: disjoint ranges, and disjoint from evaluation's 1_000_000 and up."""
+
+
+@dataclass
+class PipelineConfig:
+    """Everything one pipeline run does. A preset (train/presets/NAME.yaml) fills it; --config overrides it."""
+
+    preset: str = "quick"
+    """Name of the preset this config came from (recorded in the report)."""
+    experiments: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6])
+    """Experiments to run (train/experiments/N_*.yaml); the stages they need run too (3 and 6 need 2's controller)."""
+    seed: int = 0
+    """Seed of agent training (data seeds are fixed ranges; evaluation seeds start at 1,000,000)."""
+    workers: int | None = None
+    """Worker processes of collection and evaluation (None: one per CPU core)."""
+    fast_env: bool = True
+    """Run the fast pixel-identical CarRacing-v3 everywhere (False: gymnasium's own)."""
+    wm1_rollouts: int = 10_000
+    """Random (Brownian) rollouts WM1 is trained on (the paper: 10,000)."""
+    wm2_random_rollouts: int = 1_000
+    """Random rollouts in WM2's data (the paper: 1,000)."""
+    wm2_policy_rollouts: int = 1_000
+    """Rollouts of the WM1 CMA-ES controller in WM2's data (the paper: 1,000)."""
+    policy_noise: float = 0.0
+    """Std of Gaussian noise added to the controller's actions while collecting WM2's policy rollouts."""
+    rollout_max_steps: int | None = None
+    """Cut collected rollouts after this many steps (None: CarRacing's 1000)."""
+    vae: dict[str, Any] = field(default_factory=dict)
+    """Overrides of VAE training (`sb3-wm train-vae` flags as fields: epochs, batch_size, max_frames, ...)."""
+    mdrnn: dict[str, Any] = field(default_factory=dict)
+    """Overrides of MDRNN training (epochs, seq_len, batch_size, ...)."""
+    agents: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per algorithm (cmaes, ppo, ddpg), overrides of train/agents/ALGO.yaml (the paper's settings)."""
+    eval_episodes: int = 100
+    """Episodes of each final evaluation (fixed seeds 1,000,000 ...; Table I: 100)."""
+    eval_max_episode_steps: int | None = None
+    """Cut evaluation episodes after this many steps (None: CarRacing's 1000). For smoke runs only."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str) -> PipelineConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise UserError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        config = cls(**data)
+        bad = sorted(set(config.experiments) - set(range(1, 7)))
+        if bad:
+            raise UserError(f"{where}: experiments must be among 1-6, got {bad}")
+        unknown_algos = sorted(set(config.agents) - {"cmaes", "ppo", "ddpg"})
+        if unknown_algos:
+            raise UserError(f"{where}: agents: unknown algorithm(s) {', '.join(unknown_algos)}")
+        return config
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise UserError(f"config '{path}': no such file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise UserError(f"config '{path}': not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"config '{path}': expected a mapping of settings, got {type(data).__name__}")
+    return data
+
+
+def load_pipeline_config(
+    preset: str = "quick", config_file: str | os.PathLike | None = None, experiments: list[int] | None = None
+) -> PipelineConfig:
+    """The preset's settings, overridden by ``config_file`` and then by ``experiments``."""
+    if preset not in PRESETS:
+        raise UserError(f"--preset: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    data = _read_yaml(TRAIN_DIR / "presets" / f"{preset}.yaml")
+    data["preset"] = preset
+    where = f"preset '{preset}'"
+    if config_file is not None:
+        override = _read_yaml(Path(config_file))
+        for key, value in override.items():  # one level of merging for the nested sections
+            if isinstance(value, dict) and isinstance(data.get(key), dict):
+                data[key] = {**data[key], **value}
+            else:
+                data[key] = value
+        where = f"config '{config_file}'"
+    if experiments is not None:
+        data["experiments"] = experiments
+    return PipelineConfig.from_dict(data, where)
+
+
+def read_experiments() -> dict[int, dict[str, Any]]:
+    """train/experiments/*.yaml by experiment number."""
+    experiments = {}
+    for path in sorted((TRAIN_DIR / "experiments").glob("*.yaml")):
+        data = _read_yaml(path)
+        experiments[int(data["experiment"])] = data
+    return experiments
+
+
+@dataclass
+class StageRecord:
+    """What one completed stage took."""
+
+    stage: str
+    seconds: float
+    env_frames: int | None
+    finished: float
+    detail: str = ""
+
+
+class Pipeline:
+    """
+    The stages of one run folder.
+
+    :param config: what to run
+    :param run_dir: the run folder (created; a folder holding a run with the same config is resumed)
+    :param progress: show progress bars
+    """
+
+    def __init__(self, config: PipelineConfig, run_dir: str | os.PathLike, progress: bool = True) -> None:
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        self.records: list[StageRecord] = []
+        self.skipped: list[str] = []
+        self._visited: set[str] = set()  # iteration 2 asks again for the WM1 controller of Experiment 2
+
+    # --- bookkeeping -------------------------------------------------------------------------------------------
+    def _prepare(self) -> None:
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            raise UserError(f"--out '{self.run_dir}': exists and is not a folder")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        config_path = self.run_dir / "config.json"
+        current = self.config.to_dict()
+        if config_path.is_file():
+            previous = json.loads(config_path.read_text())
+            changed = sorted(
+                k for k in set(previous) | set(current) if k != "experiments" and previous.get(k) != current.get(k)
+            )
+            if changed:
+                raise UserError(
+                    f"--out '{self.run_dir}': holds a run with other settings ({', '.join(changed)} differ); "
+                    "choose another --out, or delete the folder to start over"
+                )
+        atomic_write(config_path, lambda tmp: Path(tmp).write_text(json.dumps(current, indent=2)))
+
+    def _stage(self, name: str, run: Callable[[], tuple[int | None, str]]) -> None:
+        if name in self._visited:
+            return
+        self._visited.add(name)
+        marker = self.run_dir / "stages" / f"{name}.json"
+        if marker.is_file():
+            self.skipped.append(name)
+            print(f"[pipeline] {name}: done already, skipped")
+            return
+        print(f"[pipeline] {name} ...", flush=True)
+        start = time.perf_counter()
+        frames, detail = run()
+        record = StageRecord(name, time.perf_counter() - start, frames, time.time(), detail)
+        atomic_write(marker, lambda tmp: Path(tmp).write_text(json.dumps(dataclasses.asdict(record), indent=2)))
+        self.records.append(record)
+        print(f"[pipeline] {name}: {record.seconds / 60:.1f} min. {detail}", flush=True)
+
+    # --- stages ------------------------------------------------------------------------------------------------
+    def _collect(self, name: str, out: Path, rollouts: int, seed: int, policy: str = "brownian", noise=None) -> None:
+        from sb3_worldmodel.data import CollectConfig, collect_rollouts
+
+        def run() -> tuple[int, str]:
+            summary = collect_rollouts(
+                CollectConfig(
+                    out=str(out),
+                    rollouts=rollouts,
+                    workers=self.config.workers,
+                    policy=policy,
+                    noise=noise,
+                    max_steps=self.config.rollout_max_steps,
+                    seed=seed,
+                    stock_env=not self.config.fast_env,
+                    progress=self.progress,
+                )
+            )
+            return summary.frames, str(summary)
+
+        self._stage(name, run)
+
+    def _world_model(self, tag: str, data_dirs: list[Path]) -> Path:
+        from sb3_worldmodel.mdrnn import MDRNNTrainConfig, train_mdrnn
+        from sb3_worldmodel.vae import VAETrainConfig, train_vae
+
+        folder = self.run_dir / tag
+        vae_path, wm_path = folder / "vae.pt", folder / "world_model.pt"
+        data = [str(d) for d in data_dirs]
+
+        def run_vae() -> tuple[None, str]:
+            result = train_vae(
+                VAETrainConfig(
+                    data=data, out=str(vae_path), seed=self.config.seed, progress=self.progress, **self.config.vae
+                )
+            )
+            return None, f"best epoch {result.best_epoch} of {result.epochs}, validation loss {result.best_loss:.4g}"
+
+        def run_mdrnn() -> tuple[None, str]:
+            result = train_mdrnn(
+                MDRNNTrainConfig(
+                    data=data,
+                    vae=str(vae_path),
+                    out=str(wm_path),
+                    seed=self.config.seed,
+                    progress=self.progress,
+                    **self.config.mdrnn,
+                )
+            )
+            return None, f"best epoch {result.best_epoch} of {result.epochs}, validation loss {result.best_loss:.4g}"
+
+        self._stage(f"train-vae-{tag}", run_vae)
+        self._stage(f"train-mdrnn-{tag}", run_mdrnn)
+        return wm_path
+
+    def _agent(self, algo: str, column: str, world_model: Path | None) -> Path:
+        from sb3_worldmodel.agents import train_agent
+        from sb3_worldmodel.evaluate import evaluate_folder
+        from sb3_worldmodel.report import agent_folder
+
+        agent_dir = self.run_dir / "agents" / agent_folder(algo, column)
+        overrides = dict(self.config.agents.get(algo, {}))
+        overrides.setdefault("fast_env", self.config.fast_env)
+        if algo == "cmaes":
+            overrides.setdefault("workers", self.config.workers)
+
+        def run_train() -> tuple[int | None, str]:
+            train_agent(
+                algo,
+                agent_dir,
+                world_model=world_model,
+                pixels=world_model is None,
+                config=overrides,
+                seed=self.config.seed,
+                progress_bar=self.progress,
+            )
+            info = json.loads((agent_dir / "agent.json").read_text())
+            return info.get("env_frames"), f"agent folder {agent_dir}"
+
+        def run_evaluate() -> tuple[int, str]:
+            result, path = evaluate_folder(
+                agent_dir,
+                episodes=self.config.eval_episodes,
+                workers=self.config.workers,
+                max_episode_steps=self.config.eval_max_episode_steps,
+            )
+            return int(sum(result.lengths)), f"{result.summary()} -> {path}"
+
+        self._stage(f"train-{agent_dir.name}", run_train)
+        self._stage(f"evaluate-{agent_dir.name}", run_evaluate)
+        return agent_dir
+
+    # --- the whole run -----------------------------------------------------------------------------------------
+    def run(self) -> Path:
+        """Run every stage the chosen experiments need (skipping completed ones); return the report's path."""
+        from sb3_worldmodel.report import write_report
+        from sb3_worldmodel.world_model import init_world_model
+
+        self._prepare()
+        experiments = read_experiments()
+        chosen = sorted(set(self.config.experiments))
+        uses = {experiments[n]["world_model"] for n in chosen}
+        need_wm1 = bool(uses & {"wm1", "wm2"})
+        wm1 = wm2 = None
+        if "untrained" in uses:
+            untrained = self.run_dir / "untrained" / "world_model.pt"
+
+            def run_init() -> tuple[None, str]:
+                init_world_model(self.config.seed).save(untrained)
+                return None, f"wrote {untrained}"
+
+            self._stage("init-wm-untrained", run_init)
+        if need_wm1:
+            rollouts = self.run_dir / "wm1" / "rollouts"
+            self._collect("collect-wm1", rollouts, self.config.wm1_rollouts, WM1_SEED)
+            wm1 = self._world_model("wm1", [rollouts])
+        for number in chosen:
+            spec = experiments[number]
+            if spec["world_model"] == "wm2":
+                continue
+            world_model = {"untrained": self.run_dir / "untrained" / "world_model.pt", "wm1": wm1, "pixels": None}
+            column = "baseline" if spec["world_model"] in ("untrained", "pixels") else spec["world_model"]
+            for algo in spec["agents"]:
+                self._agent(algo, column, world_model[spec["world_model"]])
+        if "wm2" in uses:
+            controller = self._agent("cmaes", "wm1", wm1)  # iteration 2 collects with the WM1 controller
+            random_dir, policy_dir = self.run_dir / "wm2" / "rollouts-random", self.run_dir / "wm2" / "rollouts-policy"
+            self._collect("collect-wm2-random", random_dir, self.config.wm2_random_rollouts, WM2_RANDOM_SEED)
+            self._collect(
+                "collect-wm2-policy",
+                policy_dir,
+                self.config.wm2_policy_rollouts,
+                WM2_POLICY_SEED,
+                policy=str(controller),
+                noise=self.config.policy_noise,
+            )
+            wm2 = self._world_model("wm2", [random_dir, policy_dir])
+            for number in chosen:
+                if experiments[number]["world_model"] == "wm2":
+                    for algo in experiments[number]["agents"]:
+                        self._agent(algo, "wm2", wm2)
+        report = write_report(self.run_dir)
+        print(self.summary(report))
+        return report
+
+    def summary(self, report: Path) -> str:
+        ran = sum(r.seconds for r in self.records)
+        lines = [
+            f"[pipeline] {len(self.records)} stage(s) run in {ran / 60:.1f} min, {len(self.skipped)} skipped "
+            f"(done already). Report: {report}"
+        ]
+        text = report.read_text()
+        start = text.find("| agent |")
+        if start >= 0:
+            lines.append(text[start : text.find("\n\n", start)])
+        return "\n".join(lines)
+
+
+def run_pipeline(
+    preset: str = "quick",
+    config_file: str | os.PathLike | None = None,
+    out: str | os.PathLike | None = None,
+    experiments: list[int] | None = None,
+    progress: bool = True,
+) -> Path:
+    """``sb3-wm pipeline``: run (or resume) a preset into ``out`` (default runs/PRESET); return the report path."""
+    config = load_pipeline_config(preset, config_file, experiments)
+    return Pipeline(config, out or Path("runs") / preset, progress).run()
