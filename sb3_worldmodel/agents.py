@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -52,10 +51,13 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.td3.policies import Actor, TD3Policy
 from torch import nn
 
-from sb3_worldmodel.checkpoint import atomic_write
+from sb3_worldmodel.checkpoint import atomic_write, file_sha256, read_yaml
 from sb3_worldmodel.envs import make_car_racing, resolve_env_id
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.world_model import Preprocessing
+
+if typing.TYPE_CHECKING:
+    from sb3_worldmodel.evaluate import BackendConfig
 
 ALGOS = ("cmaes", "ppo", "ddpg")
 OBS_WORLD_MODEL = "world_model"
@@ -597,7 +599,7 @@ def load_config(
     elif isinstance(config, dict):
         values = dict(config)
     else:
-        values, where = _read_yaml(config), f"config '{config}'"
+        values, where = read_yaml(config), f"config '{config}'"
     file_algo = values.pop("algo", algo)
     if file_algo != algo:
         raise UserError(f"{where}: is a config for {file_algo!r}, not {algo!r}")
@@ -613,33 +615,7 @@ def load_config(
         raise UserError(f"{where}: {exc}") from None
 
 
-def _read_yaml(path: str | os.PathLike) -> dict[str, Any]:
-    import yaml
-
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"config '{path}': no such file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise UserError(f"config '{path}': not valid YAML ({str(exc).splitlines()[0]})") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise UserError(f"config '{path}': expected a mapping of setting: value, got {type(data).__name__}")
-    return data
-
-
 # --- agent folders --------------------------------------------------------------------------------------------
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
     """Write ``data`` as indented JSON, atomically."""
     text = json.dumps(data, indent=2, sort_keys=False) + "\n"
@@ -869,6 +845,7 @@ def train_agent(
     seed: int = 0,
     device: str = "auto",
     progress_bar: bool = True,
+    backend: BackendConfig | None = None,
     **overrides: Any,
 ) -> Path:
     """
@@ -882,6 +859,7 @@ def train_agent(
     :param seed: run seed (model initialisation, training episodes)
     :param device: torch device of the networks and world model ("auto": CUDA when available)
     :param progress_bar: show a progress display
+    :param backend: cmaes: where candidates are scored (None: local worker processes; see docs/scaling.md)
     :param overrides: config fields that win over ``config`` (None values ignored)
     :return: the agent folder
     """
@@ -901,7 +879,9 @@ def train_agent(
     if algo == "cmaes":
         from sb3_worldmodel.controller import train_cmaes
 
-        return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar)
+        return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend)
+    if backend is not None and backend.name != "process":
+        raise UserError(f"--backend {backend.name} is for cmaes, not {algo}")
     return _train_sb3(algo, Path(out_dir), world_model, cfg, seed, device, progress_bar)
 
 

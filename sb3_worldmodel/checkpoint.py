@@ -1,7 +1,9 @@
-"""One-file checkpoints that load with ``torch.load(weights_only=True)`` and fail with a clear message."""
+"""Files on disk: atomic writes, hashes, YAML settings, and one-file checkpoints that load with
+``torch.load(weights_only=True)`` and fail with a clear message."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 import tempfile
@@ -11,7 +13,7 @@ from typing import Any
 
 import torch
 
-from sb3_worldmodel.errors import CheckpointError
+from sb3_worldmodel.errors import CheckpointError, UserError
 
 FORMAT = "sb3-worldmodel"
 FORMAT_VERSION = 1
@@ -29,6 +31,37 @@ def atomic_write(path: str | os.PathLike, write) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_yaml(path: str | os.PathLike) -> dict[str, Any]:
+    """
+    A YAML file of settings as a dict (empty for an empty file).
+
+    :raises UserError: missing file, invalid YAML, or not a mapping
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"config '{path}': no such file")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise UserError(f"config '{path}': not valid YAML ({str(exc).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise UserError(f"config '{path}': expected a mapping of setting: value, got {type(data).__name__}")
+    return data
 
 
 def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any]) -> None:

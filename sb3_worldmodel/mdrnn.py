@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_worldmodel.checkpoint import load_checkpoint, save_checkpoint
+from sb3_worldmodel.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.vae import (
     ConvVAE,
@@ -24,10 +24,10 @@ from sb3_worldmodel.vae import (
     TrainResult,
     check_finite,
     check_train_settings,
-    file_sha256,
     frames_to_tensor,
     load_vae,
     resolve_device,
+    restore_training,
     write_history_csv,
 )
 
@@ -423,19 +423,9 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
                 f"give {_mdrnn_config(model)}; choose another --out or delete {files.last}"
             )
         else:
-            training = content.get("training") or {}
-            model.load_state_dict(content["state_dict"])
-            if "optimizer" in training:
-                optimizer.load_state_dict(training["optimizer"])
-            for group in optimizer.param_groups:
-                group["lr"] = config.lr
-            history = list(training.get("history", []))
-            best_loss = float(training.get("best_loss", math.inf))
-            best_epoch = int(training.get("best_epoch", 0))
-            done = int(training.get("epoch", 0))
-            say(f"train-mdrnn: resuming from {files.last} (epoch {done})")
-            if done >= config.epochs:
-                say(f"train-mdrnn: {files.last} has {done} epochs already (--epochs {config.epochs}): nothing to train")
+            history, best_loss, best_epoch, done = restore_training(
+                content, model, optimizer, config.lr, config.epochs, f"train-mdrnn: {files.last}", say
+            )
 
     train_set = SequenceDataset(
         train_series,

@@ -18,9 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from sb3_worldmodel.checkpoint import atomic_write
+from sb3_worldmodel.checkpoint import atomic_write, read_yaml
 from sb3_worldmodel.errors import UserError
 
 TRAIN_DIR = Path(__file__).resolve().parents[1] / "train"
@@ -83,29 +81,17 @@ class PipelineConfig:
         return dataclasses.asdict(self)
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise UserError(f"config '{path}': no such file")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise UserError(f"config '{path}': not valid YAML ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"config '{path}': expected a mapping of settings, got {type(data).__name__}")
-    return data
-
-
 def load_pipeline_config(
     preset: str = "quick", config_file: str | os.PathLike | None = None, experiments: list[int] | None = None
 ) -> PipelineConfig:
     """The preset's settings, overridden by ``config_file`` and then by ``experiments``."""
     if preset not in PRESETS:
         raise UserError(f"--preset: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    data = _read_yaml(TRAIN_DIR / "presets" / f"{preset}.yaml")
+    data = read_yaml(TRAIN_DIR / "presets" / f"{preset}.yaml")
     data["preset"] = preset
     where = f"preset '{preset}'"
     if config_file is not None:
-        override = _read_yaml(Path(config_file))
+        override = read_yaml(Path(config_file))
         for key, value in override.items():  # one level of merging for the nested sections
             if isinstance(value, dict) and isinstance(data.get(key), dict):
                 data[key] = {**data[key], **value}
@@ -121,7 +107,7 @@ def read_experiments() -> dict[int, dict[str, Any]]:
     """train/experiments/*.yaml by experiment number."""
     experiments = {}
     for path in sorted((TRAIN_DIR / "experiments").glob("*.yaml")):
-        data = _read_yaml(path)
+        data = read_yaml(path)
         experiments[int(data["experiment"])] = data
     return experiments
 

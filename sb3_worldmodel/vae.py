@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import io
 import math
 import os
@@ -12,7 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -132,15 +131,6 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return resolved
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 @dataclass(frozen=True)
 class TrainingFiles:
     """The files a training run writes beside its checkpoint ``best`` (e.g. ``vae.pt``)."""
@@ -197,6 +187,37 @@ def check_finite(
         else "no checkpoint was written yet"
     )
     raise NonFiniteLossError(f"{what} loss is {value} at {where}; stopped: {kept}; {hint}")
+
+
+def restore_training(
+    content: dict[str, Any],
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    lr: float,
+    epochs: int,
+    what: str,
+    say: Callable[[str], Any],
+) -> tuple[list[dict[str, Any]], float, int, int]:
+    """
+    Load a ``.last`` checkpoint's weights and optimizer state to resume training (the learning rate is the
+    one asked for now).
+
+    :param content: the checkpoint's content
+    :param what: "command: path", for the messages
+    :return: the loss history, best loss, best epoch and the number of epochs done
+    """
+    training = content.get("training") or {}
+    model.load_state_dict(content["state_dict"])
+    if "optimizer" in training:
+        optimizer.load_state_dict(training["optimizer"])
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    done = int(training.get("epoch", 0))
+    say(f"{what}: resuming (epoch {done})")
+    if done >= epochs:
+        say(f"{what}: {done} epochs done already (--epochs {epochs}): nothing to train")
+    history = list(training.get("history", []))
+    return history, float(training.get("best_loss", math.inf)), int(training.get("best_epoch", 0)), done
 
 
 def write_history_csv(path: Path, history: Sequence[dict[str, Any]]) -> None:
@@ -441,19 +462,9 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
                 f"preprocessing {content['preprocessing']}, the data/settings give {config.z_size} and "
                 f"{preprocessing_dict}; choose another --out or delete {files.last}"
             )
-        training = content.get("training") or {}
-        model.load_state_dict(content["state_dict"])
-        if "optimizer" in training:
-            optimizer.load_state_dict(training["optimizer"])
-        for group in optimizer.param_groups:
-            group["lr"] = config.lr
-        history = list(training.get("history", []))
-        best_loss = float(training.get("best_loss", math.inf))
-        best_epoch = int(training.get("best_epoch", 0))
-        done = int(training.get("epoch", 0))
-        say(f"train-vae: resuming from {files.last} (epoch {done})")
-        if done >= config.epochs:
-            say(f"train-vae: {files.last} has {done} epochs already (--epochs {config.epochs}): nothing to train")
+        history, best_loss, best_epoch, done = restore_training(
+            content, model, optimizer, config.lr, config.epochs, f"train-vae: {files.last}", say
+        )
 
     train_set = FrameDataset(
         train_refs,

@@ -13,12 +13,13 @@ import torch
 
 from sb3_worldmodel import mdrnn as mdrnn_module
 from sb3_worldmodel import vae as vae_module
+from sb3_worldmodel.checkpoint import file_sha256
 from sb3_worldmodel.cli import build_parser, main
 from sb3_worldmodel.data import CollectConfig, Rollout, SequenceDataset, collect_rollouts, open_rollout_dirs
 from sb3_worldmodel.envs import make_car_racing
 from sb3_worldmodel.errors import NonFiniteLossError
 from sb3_worldmodel.mdrnn import MDRNNTrainConfig, encode_rollouts, latent_cache_dir, train_mdrnn
-from sb3_worldmodel.vae import VAETrainConfig, file_sha256, load_vae, train_vae
+from sb3_worldmodel.vae import VAETrainConfig, load_vae, train_vae
 from sb3_worldmodel.world_model import WorldModel
 from sb3_worldmodel.wrappers import WorldModelObsWrapper
 
