@@ -27,6 +27,10 @@ WM1_SEED, WM2_RANDOM_SEED, WM2_POLICY_SEED = 0, 200_000, 300_000
 """First rollout seed of each data set: disjoint ranges, and disjoint from evaluation's 1_000_000 and up."""
 
 
+_SET_BY_PIPELINE = {"data", "out", "vae", "seed", "progress", "device"}
+"""Training settings the pipeline fills in itself (not allowed in a preset's vae/mdrnn sections)."""
+
+
 @dataclass
 class PipelineConfig:
     """Everything one pipeline run does. A preset (train/presets/NAME.yaml) fills it; --config overrides it."""
@@ -56,11 +60,14 @@ class PipelineConfig:
     mdrnn: dict[str, Any] = field(default_factory=dict)
     """Overrides of MDRNN training (epochs, seq_len, batch_size, ...)."""
     agents: dict[str, dict[str, Any]] = field(default_factory=dict)
-    """Per algorithm (cmaes, ppo, ddpg), overrides of train/agents/ALGO.yaml (the paper's settings)."""
+    """Per algorithm (cmaes, ppo, ddpg), overrides of the paper's settings (the defaults of the config classes in
+    sb3_worldmodel.agents, which train/agents/ALGO.yaml document)."""
     eval_episodes: int = 100
     """Episodes of each final evaluation (fixed seeds 1,000,000 ...; Table I: 100)."""
     eval_max_episode_steps: int | None = None
     """Cut evaluation episodes after this many steps (None: CarRacing's 1000). For smoke runs only."""
+    device: str = "auto"
+    """Torch device of world-model and agent training ("auto": CUDA when available)."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str) -> PipelineConfig:
@@ -75,6 +82,20 @@ class PipelineConfig:
         unknown_algos = sorted(set(config.agents) - {"cmaes", "ppo", "ddpg"})
         if unknown_algos:
             raise UserError(f"{where}: agents: unknown algorithm(s) {', '.join(unknown_algos)}")
+        from sb3_worldmodel.mdrnn import MDRNNTrainConfig
+        from sb3_worldmodel.vae import VAETrainConfig
+
+        for section, settings, config_class in (
+            ("vae", config.vae, VAETrainConfig),
+            ("mdrnn", config.mdrnn, MDRNNTrainConfig),
+        ):
+            allowed = {f.name for f in dataclasses.fields(config_class)} - _SET_BY_PIPELINE
+            unknown = sorted(set(settings) - allowed)
+            if unknown:
+                raise UserError(
+                    f"{where}: {section}: unknown or pipeline-set setting(s) {', '.join(unknown)}; "
+                    f"allowed: {', '.join(sorted(allowed))}"
+                )
         return config
 
     def to_dict(self) -> dict[str, Any]:
@@ -87,7 +108,13 @@ def load_pipeline_config(
     """The preset's settings, overridden by ``config_file`` and then by ``experiments``."""
     if preset not in PRESETS:
         raise UserError(f"--preset: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    data = read_yaml(TRAIN_DIR / "presets" / f"{preset}.yaml")
+    preset_file = TRAIN_DIR / "presets" / f"{preset}.yaml"
+    if not preset_file.is_file():
+        raise UserError(
+            f"preset '{preset}': {preset_file} not found; the pipeline reads train/ from a checkout of the project "
+            '(pip install -e ".[dev]" in a clone)'
+        )
+    data = read_yaml(preset_file)
     data["preset"] = preset
     where = f"preset '{preset}'"
     if config_file is not None:
@@ -222,6 +249,7 @@ class Pipeline:
                     out=str(wm_path),
                     seed=self.config.seed,
                     progress=self.progress,
+                    device=self.config.device,
                     **self.config.mdrnn,
                 )
             )
@@ -250,6 +278,7 @@ class Pipeline:
                 pixels=world_model is None,
                 config=overrides,
                 seed=self.config.seed,
+                device=self.config.device,
                 progress_bar=self.progress,
             )
             info = json.loads((agent_dir / "agent.json").read_text())

@@ -112,3 +112,9 @@ def test_bad_pipeline_settings_are_named(tmp_path):
         load_pipeline_config("smoke", bad)
     with pytest.raises(UserError, match="unknown preset"):
         load_pipeline_config("huge")
+    bad.write_text("vae: {epochz: 3}\n")
+    with pytest.raises(UserError, match="vae: unknown or pipeline-set setting.*epochz"):
+        load_pipeline_config("smoke", bad)
+    bad.write_text("mdrnn: {seed: 3}\n")
+    with pytest.raises(UserError, match="mdrnn: unknown or pipeline-set setting.*seed"):
+        load_pipeline_config("smoke", bad)

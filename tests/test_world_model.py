@@ -108,6 +108,13 @@ def test_save_load_gives_identical_outputs(tmp_path, car_frames):
     assert isinstance(torch.load(path, weights_only=True), dict)
 
 
+def test_checkpoints_get_the_mode_of_a_plain_file(tmp_path):
+    init_world_model().save(tmp_path / "wm.pt")
+    (tmp_path / "plain").write_text("")
+    assert (tmp_path / "wm.pt").stat().st_mode == (tmp_path / "plain").stat().st_mode
+    assert not list(tmp_path.glob(".*.tmp")), "no temporary file is left behind"
+
+
 def test_preprocessing_crop_and_resize_recorded(tmp_path, car_frames):
     from sb3_worldmodel.world_model import WorldModelConfig
 
