@@ -170,7 +170,63 @@ def _world_model_section(report: BenchReport, quick: bool) -> None:
     bench_world_model(report, init_world_model(0), steps=20 if quick else 200, repeats=1 if quick else 3)
 
 
+def bench_data(report: BenchReport, rollouts: int = 8, max_steps: int = 1000) -> None:
+    """Collection frames/s with 1 and 2 workers and bytes per frame on disk."""
+    from sb3_worldmodel.data import bench_collection
+
+    section = "Rollout collection (Brownian policy, fast env, compressed .npz)"
+    one = bench_collection(1, rollouts // 2, max_steps)
+    two = bench_collection(2, rollouts, max_steps)
+    report.add(section, "1 worker", one["frames_per_s"], "frames/s", f"{rollouts // 2} x {max_steps} steps")
+    report.add(
+        section,
+        "2 workers",
+        two["frames_per_s"],
+        "frames/s",
+        f"{two['frames_per_s'] / one['frames_per_s']:.2f}x 1 worker",
+    )
+    report.add(section, "size on disk", two["bytes_per_frame"], "bytes / frame", "64x64x3 raw: 12,288")
+
+
+def bench_vae(report: BenchReport, batches: int = 20, memory_rollouts: tuple[int, int] = (20, 200)) -> None:
+    """VAE training images/s through the data pipeline vs on random tensors; peak memory vs data-set size."""
+    import tempfile
+
+    from sb3_worldmodel.data import CollectConfig, collect_rollouts
+    from sb3_worldmodel.vae import bench_vae_memory, bench_vae_training
+
+    section = "VAE training (batch 100, CPU)"
+    speed = bench_vae_training(batches=batches, device="cpu")
+    report.add(section, "forward+backward on random tensors", speed["raw_images_per_s"], "images/s")
+    report.add(section, "through the data pipeline", speed["pipeline_images_per_s"], "images/s")
+    report.add(section, "data pipeline cost", 100 * speed["pipeline_overhead"], "%", "1 - pipeline / raw")
+    with tempfile.TemporaryDirectory(prefix="sb3wm-bench-") as tmp:
+        folders = []
+        for count in memory_rollouts:
+            folder = f"{tmp}/rollouts{count}"
+            collect_rollouts(CollectConfig(folder, rollouts=count, workers=2, max_steps=50, progress=False))
+            folders.append(folder)
+        for result in bench_vae_memory(folders):
+            report.add(
+                section,
+                f"peak memory of train-vae, {result['rollouts']} rollouts of 50 steps",
+                result["peak_rss_mb"],
+                "MB",
+                f"{result['frames']:,} frames, 1 epoch",
+            )
+
+
+def _data_section(report: BenchReport, quick: bool) -> None:
+    bench_data(report, rollouts=2 if quick else 8, max_steps=50 if quick else 1000)
+
+
+def _vae_section(report: BenchReport, quick: bool) -> None:
+    bench_vae(report, batches=2 if quick else 20, memory_rollouts=(2, 4) if quick else (20, 200))
+
+
 SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {
     "env": _env_section,
     "world-model": _world_model_section,
+    "collect": _data_section,
+    "vae": _vae_section,
 }
