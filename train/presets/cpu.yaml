@@ -7,10 +7,11 @@ wm1_rollouts: 200             # cpu: the paper uses 10,000
 wm2_random_rollouts: 40       # cpu: 1,000
 wm2_policy_rollouts: 40       # cpu: 1,000
 rollout_max_steps: 500        # cpu: 1000; the second half of a random rollout is mostly grass
-vae: {epochs: 5, lr: 3.0e-4}  # cpu: 10 epochs at lr 1e-4 on 10M frames (fewer updates here, so a higher lr)
+vae: {epochs: 3, max_frames: 40000, lr: 5.0e-4}  # cpu: 10 epochs of 10M frames at lr 1e-4 in the paper; far
+                                                 # fewer updates here, so a higher lr
 mdrnn: {epochs: 20}
 agents:
-  cmaes: {generations: 80, popsize: 16, trials: 1, max_episode_steps: 500, eval_every: 10, eval_episodes: 5}
+  cmaes: {generations: 50, popsize: 16, trials: 1, max_episode_steps: 500, eval_every: 10, eval_episodes: 5}
   # cpu: 4 envs and bigger batches than the paper's 16 envs / batch 5, so that the gradient steps (the CNN
   # of the pixel baselines above all) fit the budget.
   ppo: {timesteps: 20000, n_envs: 4, n_steps: 128, batch_size: 64, eval_every: 10000, eval_episodes: 3}
