@@ -101,6 +101,37 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _add_backend_flags(parser: argparse.ArgumentParser, tasks: str) -> None:
+    """``--backend``, ``--ray-address``, ``--task-timeout`` (see docs/scaling.md)."""
+    parser.add_argument(
+        "--backend",
+        choices=["process", "ray"],
+        help=f"where {tasks} run: local worker processes (default: process) or Ray actors on this machine or a "
+        'cluster (pip install -e ".[ray]"; --workers then counts actors, None: one per cluster CPU); results are '
+        "the same",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="ray: the cluster to join (auto, HOST:6379 or ray://HOST:10001); None: $RAY_ADDRESS if set, "
+        "else a local Ray instance",
+    )
+    parser.add_argument(
+        "--task-timeout",
+        type=_positive_float,
+        metavar="S",
+        help="ray: a task (one episode or rollout) running longer than S seconds is retried on a fresh worker; "
+        "3 failures of one task stop the run (default: 600)",
+    )
+
+
+def _backend(args: argparse.Namespace):
+    """The :class:`~sb3_worldmodel.evaluate.BackendConfig` of the backend flags."""
+    from sb3_worldmodel.evaluate import BackendConfig
+
+    return BackendConfig(args.backend or "process", args.ray_address, args.task_timeout)
+
+
 class _one_line_warnings:
     """Print warnings (e.g. a changed world model) as one ``sb3-wm CMD: warning: ...`` line each."""
 
@@ -132,6 +163,9 @@ def _train(args: argparse.Namespace) -> None:
         "popsize": ("cmaes",),
         "trials": ("cmaes",),
         "workers": ("cmaes",),
+        "backend": ("cmaes",),
+        "ray_address": ("cmaes",),
+        "task_timeout": ("cmaes",),
     }
     for name, algos in per_algo.items():
         if getattr(args, name) is not None and args.algo not in algos:
@@ -163,6 +197,7 @@ def _train(args: argparse.Namespace) -> None:
             seed=args.seed,
             device=args.device,
             progress_bar=not args.no_progress,
+            **({"backend": _backend(args)} if args.algo == "cmaes" else {}),
             **overrides,
         )
     print(f"agent in {out}; evaluate it with: sb3-wm evaluate {out}")
@@ -233,6 +268,7 @@ def _register_train(subparsers) -> None:
         type=_non_negative_int,
         help="cmaes: worker processes scoring candidates; None: one per core, 0: in-process",
     )
+    _add_backend_flags(parser, "cmaes: candidate episodes")
     parser.add_argument("--no-progress", action="store_true", help="no progress display")
 
 
@@ -251,6 +287,7 @@ def _evaluate(args: argparse.Namespace) -> None:
             out=args.out,
             which=args.which,
             max_episode_steps=args.max_steps,
+            backend=_backend(args),
         )
     print(f"{args.agent_dir} ({result.extra['algo']}, {result.extra['obs']}, {args.which}): {result.summary()}")
     print(f"wrote {path}")
@@ -282,6 +319,7 @@ def _register_evaluate(subparsers) -> None:
     parser.add_argument(
         "--max-steps", type=positive_int, metavar="T", help="cut episodes after T steps; None: CarRacing's 1000"
     )
+    _add_backend_flags(parser, "episodes")
 
 
 # --- collect / train-vae / train-mdrnn -------------------------------------------------------------------------
@@ -319,6 +357,7 @@ def _collect(args: argparse.Namespace) -> None:
         seed=args.seed,
         stock_env=args.stock_env,
         progress=not args.no_progress,
+        backend=_backend(args),
     )
     try:
         with _one_line_warnings("collect"):
@@ -364,6 +403,7 @@ def _register_collect(subparsers) -> None:
     parser.add_argument(
         "--stock-env", action="store_true", help="gymnasium's CarRacing-v3 instead of the fast pixel-identical one"
     )
+    _add_backend_flags(parser, "rollouts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -3,9 +3,10 @@ The World Models controller: a linear map a = W [z, h] + b (867 parameters for 2
 actions), trained with CMA-ES (pycma, ask/tell) on episode returns.
 
 Candidates are scored in a long-lived pool of worker processes that each load the world model once
-(:class:`~sb3_worldmodel.evaluate.EpisodeRunner`). A run is a function of its seed: the episode seeds of
-generation g come from (seed, g), CMA-ES samples from its own seeded generator (pickled with it), and the
-pickled state written after every generation lets a rerun continue the very same run.
+(:class:`~sb3_worldmodel.evaluate.EpisodeRunner`), or of Ray actors (``backend``, docs/scaling.md). A run
+is a function of its seed: the episode seeds of generation g come from (seed, g), CMA-ES samples from its own
+seeded generator (pickled with it), and the pickled state written after every generation lets a rerun continue
+the very same run, on either backend.
 """
 
 from __future__ import annotations

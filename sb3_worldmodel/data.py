@@ -39,7 +39,7 @@ import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -47,6 +47,9 @@ import numpy as np
 from sb3_worldmodel.checkpoint import atomic_write
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.world_model import Preprocessing
+
+if TYPE_CHECKING:
+    from sb3_worldmodel.evaluate import BackendConfig
 
 DATA_FORMAT = "sb3-worldmodel-rollouts"
 DATA_FORMAT_VERSION = 1
@@ -115,17 +118,28 @@ class Rollout:
 
         def write(tmp: str) -> None:
             with open(tmp, "wb") as file:
-                np.savez_compressed(
-                    file,
-                    frames=self.frames,
-                    actions=self.actions,
-                    rewards=self.rewards,
-                    terminated=self.terminated,
-                    truncated=self.truncated,
-                    seed=np.int64(self.seed),
-                )
+                self._write_npz(file)
 
         atomic_write(path, write)
+
+    def to_bytes(self) -> bytes:
+        """The compressed ``.npz`` file :meth:`save` writes, in memory (Ray workers send rollouts to the driver)."""
+        import io
+
+        buffer = io.BytesIO()
+        self._write_npz(buffer)
+        return buffer.getvalue()
+
+    def _write_npz(self, file) -> None:
+        np.savez_compressed(
+            file,
+            frames=self.frames,
+            actions=self.actions,
+            rewards=self.rewards,
+            terminated=self.terminated,
+            truncated=self.truncated,
+            seed=np.int64(self.seed),
+        )
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Rollout:
@@ -329,6 +343,8 @@ class CollectConfig:
     """Frame preprocessing (the world model's); stored in meta.json and from there in the checkpoints."""
     progress: bool = True
     """Show a progress bar."""
+    backend: BackendConfig | None = None
+    """Where rollouts are collected (None: local worker processes; Ray: ``workers`` None is one actor per CPU)."""
 
 
 @dataclass
@@ -400,8 +416,12 @@ class _Collector:
             self.agent = _load_agent(spec.policy)
             self.env = self.agent.wrap_env(self.recorder)
 
+    def rollout(self, seed: int) -> Rollout:
+        """Collect the rollout of ``seed`` (in memory)."""
+        return self._brownian(seed) if self.agent is None else self._agent(seed)
+
     def collect(self, seed: int) -> dict[str, Any]:
-        rollout = self._brownian(seed) if self.agent is None else self._agent(seed)
+        rollout = self.rollout(seed)
         path = Path(self.spec.out) / rollout_name(seed)
         rollout.save(path)
         entry = _manifest_entry(rollout, self.spec.policy)
@@ -608,6 +628,9 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
     from tqdm.auto import tqdm
 
     policy, noise, workers = _validate_collect(config)
+    on_ray = config.backend is not None and config.backend.name == "ray"
+    if on_ray:
+        import sb3_worldmodel.ray_backend  # noqa: F401  (fails now, with the install hint, if Ray is missing)
     folder = Path(config.out)
     if folder.exists() and not folder.is_dir():
         raise UserError(f"--out '{folder}': exists and is not a folder")
@@ -643,7 +666,15 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
         returns: list[float] = []
         start = time.perf_counter()
         if todo:
-            results = _collect_in_process(spec, todo) if workers == 1 else _collect_in_pool(spec, todo, workers)
+            if on_ray:
+                from sb3_worldmodel.ray_backend import RayRolloutCollector
+
+                results = RayRolloutCollector(spec, todo, config.workers, config.backend)
+                workers = results.workers
+            elif workers == 1:
+                results = _collect_in_process(spec, todo)
+            else:
+                results = _collect_in_pool(spec, todo, workers)
             bar = tqdm(total=len(todo), unit="rollout", desc="collect", disable=not config.progress, dynamic_ncols=True)
             try:
                 with open(folder / MANIFEST_FILE, "a") as manifest:

@@ -54,6 +54,8 @@ class BackendConfig:
     """Ray: seconds a task may run before it is counted as failed and retried (None: ``DEFAULT_TASK_TIMEOUT``)."""
     max_attempts: int = 3
     """Ray: a task whose worker dies or that times out this many times stops the run, with an error naming it."""
+    start_timeout: float = 300.0
+    """Ray: seconds to wait for a first worker to start (env built, world model or agent loaded) before giving up."""
 
     def __post_init__(self) -> None:
         if self.name not in BACKENDS:
@@ -64,6 +66,8 @@ class BackendConfig:
                     raise UserError(f"{flag} is for --backend ray, not --backend {self.name}")
         if self.task_timeout is not None and not (0 < self.task_timeout < float("inf")):
             raise UserError(f"--task-timeout: must be a positive number of seconds, got {self.task_timeout}")
+        if not (0 < self.start_timeout < float("inf")):
+            raise UserError(f"start_timeout must be a positive number of seconds, got {self.start_timeout}")
         if self.max_attempts < 1:
             raise UserError(f"max_attempts must be >= 1, got {self.max_attempts}")
 
