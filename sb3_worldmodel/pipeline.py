@@ -68,6 +68,18 @@ class PipelineConfig:
     """Cut evaluation episodes after this many steps (None: CarRacing's 1000). For smoke runs only."""
     device: str = "auto"
     """Torch device of world-model and agent training ("auto": CUDA when available)."""
+    backend: str = "process"
+    """Where collection, CMA-ES candidates and evaluation episodes run: "process" or "ray" (docs/scaling.md)."""
+    ray_address: str | None = None
+    """Ray cluster to join (None: RAY_ADDRESS if set, else a local Ray)."""
+    task_timeout: float | None = None
+    """Ray: seconds a task may run before it is retried on another worker."""
+
+    def backend_config(self):
+        """The :class:`~sb3_worldmodel.evaluate.BackendConfig` of these settings."""
+        from sb3_worldmodel.evaluate import BackendConfig
+
+        return BackendConfig(self.backend, self.ray_address, self.task_timeout)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str) -> PipelineConfig:
@@ -76,6 +88,7 @@ class PipelineConfig:
         if unknown:
             raise UserError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         config = cls(**data)
+        config.backend_config()  # a bad backend setting fails here, before any stage runs
         bad = sorted(set(config.experiments) - set(range(1, 7)))
         if bad:
             raise UserError(f"{where}: experiments must be among 1-6, got {bad}")
@@ -219,6 +232,7 @@ class Pipeline:
                     seed=seed,
                     stock_env=not self.config.fast_env,
                     progress=self.progress,
+                    backend=self.config.backend_config(),
                 )
             )
             return summary.frames, str(summary)
@@ -280,6 +294,7 @@ class Pipeline:
                 seed=self.config.seed,
                 device=self.config.device,
                 progress_bar=self.progress,
+                backend=self.config.backend_config() if algo == "cmaes" else None,
             )
             info = json.loads((agent_dir / "agent.json").read_text())
             return info.get("env_frames"), f"agent folder {agent_dir}"
@@ -290,6 +305,7 @@ class Pipeline:
                 episodes=self.config.eval_episodes,
                 workers=self.config.workers,
                 max_episode_steps=self.config.eval_max_episode_steps,
+                backend=self.config.backend_config(),
             )
             return int(sum(result.lengths)), f"{result.summary()} -> {path}"
 
