@@ -54,6 +54,7 @@ from torch import nn
 from sb3_worldmodel.checkpoint import atomic_write, file_sha256, read_yaml
 from sb3_worldmodel.envs import make_car_racing, resolve_env_id
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.vae import encoder_layers
 from sb3_worldmodel.world_model import Preprocessing
 
 if typing.TYPE_CHECKING:
@@ -162,17 +163,7 @@ class PixelEncoderCNN(BaseFeaturesExtractor):
             "wrap the env with sb3_worldmodel.agents.wrap_pixels"
         )
         channels = observation_space.shape[0]
-        self.cnn = nn.Sequential(
-            nn.Conv2d(channels, 32, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(64, 128, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(128, 256, 4, stride=2),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
+        self.cnn = encoder_layers(channels)
         with torch.no_grad():
             n_flat = self.cnn(torch.zeros(1, *observation_space.shape)).shape[1]
         self.linear = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())

@@ -24,6 +24,22 @@ from sb3_worldmodel.checkpoint import atomic_write, load_checkpoint, save_checkp
 from sb3_worldmodel.errors import CheckpointError, NonFiniteLossError, UserError
 
 
+def encoder_layers(in_channels: int = 3) -> nn.Sequential:
+    """The VAE encoder's 4 conv layers (32, 64, 128, 256 channels, kernel 4, stride 2, ReLU), flattened:
+    1024 features for a 64x64 image. The pixel baselines' CNN reuses them."""
+    return nn.Sequential(
+        nn.Conv2d(in_channels, 32, 4, stride=2),
+        nn.ReLU(),
+        nn.Conv2d(32, 64, 4, stride=2),
+        nn.ReLU(),
+        nn.Conv2d(64, 128, 4, stride=2),
+        nn.ReLU(),
+        nn.Conv2d(128, 256, 4, stride=2),
+        nn.ReLU(),
+        nn.Flatten(),
+    )
+
+
 class ConvVAE(nn.Module):
     """
     The World Models VAE.
@@ -39,17 +55,7 @@ class ConvVAE(nn.Module):
         super().__init__()
         self.z_size = z_size
         self.in_channels = in_channels
-        self.encoder = nn.Sequential(
-            nn.Conv2d(in_channels, 32, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(64, 128, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(128, 256, 4, stride=2),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
+        self.encoder = encoder_layers(in_channels)
         self.fc_mu = nn.Linear(1024, z_size)
         self.fc_logvar = nn.Linear(1024, z_size)
         self.fc_decode = nn.Linear(z_size, 1024)
