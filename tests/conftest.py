@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from sb3_worldmodel.world_model import init_world_model
 
@@ -31,3 +32,12 @@ def car_frames() -> np.ndarray:
                 frames.append(frame)
         env.close()
     return np.stack(frames)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Torch on one thread for a test module (as in the worker processes), restored afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -33,12 +33,7 @@ TRAIN_DIR = Path(__file__).resolve().parents[1] / "train" / "agents"
 SB3_TEST_CONFIG = {"max_episode_steps": 50, "eval_episodes": 2, "eval_every": 100, "vec_env": "dummy", "n_envs": 2}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_yaml_configs_are_the_paper_defaults():

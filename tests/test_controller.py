@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -23,12 +22,7 @@ from sb3_worldmodel.wrappers import WorldModelObsWrapper
 CMAES_TEST_CONFIG = {"max_episode_steps": 50, "eval_episodes": 2, "eval_every": 1, "sigma0": 1.0, "popsize": 4}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_parameters_and_squashing():

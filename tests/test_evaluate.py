@@ -8,7 +8,6 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from sb3_worldmodel import cli
 from sb3_worldmodel.agents import load_agent, train_agent
@@ -19,12 +18,7 @@ from sb3_worldmodel.world_model import init_world_model
 STEPS = 40  # episode length of every evaluation here
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -13,25 +13,16 @@ from sb3_worldmodel.pipeline import PipelineConfig, load_pipeline_config, read_e
 from sb3_worldmodel.report import ALGOS, COLUMNS, agent_folder
 
 
+def run_smoke_pipeline(run_dir, *extra: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """`sb3-wm pipeline --preset smoke --out RUN_DIR` in a subprocess."""
+    command = [sys.executable, "-m", "sb3_worldmodel.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir)]
+    return subprocess.run([*command, "--no-progress", *extra], capture_output=True, text=True, timeout=timeout)
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("pipeline") / "smoke"
-    first = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sb3_worldmodel.cli",
-            "pipeline",
-            "--preset",
-            "smoke",
-            "--out",
-            str(run_dir),
-            "--no-progress",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    first = run_smoke_pipeline(run_dir, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
     return run_dir, first
 
@@ -55,22 +46,7 @@ def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
 def test_smoke_pipeline_rerun_skips_every_stage(smoke_run):
     run_dir, _ = smoke_run
     stages = len(list((run_dir / "stages").glob("*.json")))
-    again = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sb3_worldmodel.cli",
-            "pipeline",
-            "--preset",
-            "smoke",
-            "--out",
-            str(run_dir),
-            "--no-progress",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    again = run_smoke_pipeline(run_dir, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("done already, skipped") == stages
     assert "0 stage(s) run" in again.stdout
@@ -80,22 +56,7 @@ def test_run_folder_with_other_settings_is_refused(smoke_run, tmp_path):
     run_dir, _ = smoke_run
     other = tmp_path / "other.yaml"
     other.write_text("eval_episodes: 3\n")
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sb3_worldmodel.cli",
-            "pipeline",
-            "--preset",
-            "smoke",
-            "--config",
-            str(other),
-            "--out",
-            str(run_dir),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    run = run_smoke_pipeline(run_dir, "--config", str(other), timeout=120)
     assert run.returncode == 2 and "eval_episodes" in run.stderr and "Traceback" not in run.stderr
 
 
