@@ -1,14 +1,13 @@
 """sb3-worldmodel: World Models (VAE + MDN-RNN) as Gymnasium wrappers for Stable-Baselines3 agents."""
 
-__version__ = "0.1.0"
-
-from sb3_worldmodel import envs  # noqa: E402,F401  (registers sb3_worldmodel/CarRacingFast-v3)
-from sb3_worldmodel.envs import make_car_racing  # noqa: E402
-from sb3_worldmodel.errors import CheckpointError, UserError  # noqa: E402
-from sb3_worldmodel.mdrnn import MDRNN, gmm_nll, mdrnn_loss  # noqa: E402
-from sb3_worldmodel.vae import ConvVAE, vae_loss  # noqa: E402
-from sb3_worldmodel.world_model import Preprocessing, WorldModel, WorldModelConfig, init_world_model  # noqa: E402
-from sb3_worldmodel.wrappers import VecWorldModel, WorldModelObsWrapper  # noqa: E402
+from sb3_worldmodel._version import __version__
+from sb3_worldmodel.data.preprocessing import Preprocessing
+from sb3_worldmodel.envs import make_car_racing  # importing envs registers sb3_worldmodel/CarRacingFast-v3
+from sb3_worldmodel.errors import CheckpointError, UserError
+from sb3_worldmodel.models.mdrnn import MDRNN, gmm_nll, mdrnn_loss
+from sb3_worldmodel.models.vae import ConvVAE, vae_loss
+from sb3_worldmodel.models.world_model import WorldModel, WorldModelConfig, init_world_model
+from sb3_worldmodel.wrappers import VecWorldModel, WorldModelObsWrapper
 
 __all__ = [
     "MDRNN",

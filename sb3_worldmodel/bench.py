@@ -4,14 +4,25 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from sb3_worldmodel.world_model import WorldModel, init_world_model
+from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
+from sb3_worldmodel.data.datasets import FrameDataset
+from sb3_worldmodel.data.rollouts import open_rollout_dirs
+from sb3_worldmodel.envs.factory import make_car_racing
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.models.device import resolve_device
+from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor, vae_loss
+from sb3_worldmodel.models.world_model import WorldModel, init_world_model
 
 
 @dataclass
@@ -148,8 +159,6 @@ def run_bench(sections: list[str] | None = None, quick: bool = False) -> BenchRe
 
 def bench_env(report: BenchReport, steps: int = 1000, repeats: int = 3) -> None:
     """Stock vs fast CarRacing-v3 steps/s, interleaved (stock, fast, stock, ...) so drift hits both; medians."""
-    from sb3_worldmodel.envs import bench_env_steps
-
     section = "CarRacing-v3 steps/s on one core (random actions)"
     stock, fast = [], []
     for repeat in range(repeats):
@@ -172,8 +181,6 @@ def _world_model_section(report: BenchReport, quick: bool) -> None:
 
 def bench_data(report: BenchReport, rollouts: int = 8, max_steps: int = 1000) -> None:
     """Collection frames/s with 1 and 2 workers and bytes per frame on disk."""
-    from sb3_worldmodel.data import bench_collection
-
     section = "Rollout collection (Brownian policy, fast env, compressed .npz)"
     one = bench_collection(1, rollouts // 2, max_steps)
     two = bench_collection(2, rollouts, max_steps)
@@ -190,11 +197,6 @@ def bench_data(report: BenchReport, rollouts: int = 8, max_steps: int = 1000) ->
 
 def bench_vae(report: BenchReport, batches: int = 20, memory_rollouts: tuple[int, int] = (20, 200)) -> None:
     """VAE training images/s through the data pipeline vs on random tensors; peak memory vs data-set size."""
-    import tempfile
-
-    from sb3_worldmodel.data import CollectConfig, collect_rollouts
-    from sb3_worldmodel.vae import bench_vae_memory, bench_vae_training
-
     section = "VAE training (batch 100, CPU)"
     speed = bench_vae_training(batches=batches, device="cpu")
     report.add(section, "forward+backward on random tensors", speed["raw_images_per_s"], "images/s")
@@ -222,6 +224,199 @@ def _data_section(report: BenchReport, quick: bool) -> None:
 
 def _vae_section(report: BenchReport, quick: bool) -> None:
     bench_vae(report, batches=2 if quick else 20, memory_rollouts=(2, 4) if quick else (20, 200))
+
+
+# --- measurements -------------------------------------------------------------------------------------------
+def bench_env_steps(fast: bool, steps: int = 500, seed: int = 0) -> float:
+    """
+    Measure environment steps per second (one process, random actions, resets on episode end).
+
+    :param fast: benchmark :class:`FastCarRacing` (via :func:`make_car_racing`) rather than stock CarRacing-v3.
+    :param steps: number of timed ``env.step`` calls (resets in between are timed too).
+    :param seed: seed for the track and the actions.
+    :return: steps per second.
+    """
+    env = make_car_racing(fast=fast)
+    try:
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+        start = time.perf_counter()
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                env.reset()
+        elapsed = time.perf_counter() - start
+    finally:
+        env.close()
+    return steps / elapsed
+
+
+def bench_collection(workers: int, rollouts: int, max_steps: int, stock_env: bool = False) -> dict[str, float]:
+    """
+    Collect Brownian rollouts into a temporary folder and measure them.
+
+    :param workers: worker processes
+    :param rollouts: number of rollouts
+    :param max_steps: steps per rollout
+    :param stock_env: stock CarRacing-v3 instead of the fast one
+    :return: ``frames_per_s`` (worker start-up included), ``bytes_per_frame`` on disk, ``seconds``, ``frames``
+    """
+    with tempfile.TemporaryDirectory(prefix="sb3wm-bench-collect-") as tmp:
+        summary = collect_rollouts(
+            CollectConfig(
+                out=tmp,
+                rollouts=rollouts,
+                workers=workers,
+                max_steps=max_steps,
+                stock_env=stock_env,
+                progress=False,
+            )
+        )
+    return {
+        "workers": float(summary.workers),
+        "frames": float(summary.frames),
+        "seconds": summary.seconds,
+        "frames_per_s": summary.frames_per_s,
+        "bytes_per_frame": summary.bytes_per_frame,
+    }
+
+
+def _vae_step(model: ConvVAE, optimizer: torch.optim.Optimizer, x: torch.Tensor) -> None:
+    mu, logvar = model.encode(x)
+    loss = vae_loss(model.decode(model.reparameterize(mu, logvar)), x, mu, logvar)[0]
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    loss.item()
+
+
+def bench_vae_training(
+    data_dir: str | os.PathLike | None = None,
+    batches: int = 30,
+    batch_size: int = 100,
+    device: str = "auto",
+    warmup: int = 3,
+) -> dict[str, float]:
+    """
+    VAE training images/s through the data pipeline (:class:`~sb3_worldmodel.data.FrameDataset` over a
+    rollout folder) against the same model's forward+backward+step on random tensors already in memory.
+
+    :param data_dir: a rollout folder; None: collect 8 Brownian rollouts of 150 steps into a temporary one
+    :param batches: timed batches of each kind
+    :param batch_size: frames per batch
+    :param device: torch device
+    :param warmup: untimed batches first
+    :return: ``raw_images_per_s``, ``pipeline_images_per_s``, ``loader_images_per_s`` (loading alone),
+        ``pipeline_overhead`` (1 - pipeline / raw)
+    """
+    resolved = resolve_device(device)
+    with tempfile.TemporaryDirectory(prefix="sb3wm-bench-vae-") as tmp:
+        if data_dir is None:
+            data_dir = Path(tmp) / "rollouts"
+            collect_rollouts(CollectConfig(str(data_dir), rollouts=8, workers=1, max_steps=150, progress=False))
+        refs, _ = open_rollout_dirs(data_dir)
+        needed = (batches + warmup) * batch_size
+        dataset = FrameDataset(refs, batch_size, max_frames=needed)
+        if dataset.num_frames() < needed:
+            raise UserError(f"bench: '{data_dir}' holds {dataset.num_frames()} frames, {needed} needed")
+
+        def sync() -> None:
+            if resolved.type == "cuda":
+                torch.cuda.synchronize()
+
+        torch.manual_seed(0)
+        model = ConvVAE().to(resolved).train()
+        optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+        random_frames = np.random.default_rng(0).integers(0, 256, (batch_size, 64, 64, 3), dtype=np.uint8)
+        for _ in range(warmup):
+            _vae_step(model, optimizer, frames_to_tensor(random_frames, resolved))
+        sync()
+        start = time.perf_counter()
+        for _ in range(batches):
+            _vae_step(model, optimizer, frames_to_tensor(random_frames, resolved))
+        sync()
+        raw = batches * batch_size / (time.perf_counter() - start)
+
+        start, seen = time.perf_counter(), 0
+        for frames in dataset.batches(1):
+            seen += len(frames)
+        loader = seen / (time.perf_counter() - start)
+
+        seen = 0
+        for index, frames in enumerate(dataset.batches(2)):
+            if index == warmup:
+                sync()
+                start, seen = time.perf_counter(), 0
+            _vae_step(model, optimizer, frames_to_tensor(frames, resolved))
+            seen += len(frames)
+        sync()
+        pipeline = seen / (time.perf_counter() - start)
+    return {
+        "device": str(resolved),
+        "raw_images_per_s": raw,
+        "pipeline_images_per_s": pipeline,
+        "loader_images_per_s": loader,
+        "pipeline_overhead": 1 - pipeline / raw,
+    }
+
+
+def peak_rss_of_command(argv: Sequence[str]) -> tuple[int, float]:
+    """
+    Run a command and measure it.
+
+    :return: its peak resident memory in bytes (``ru_maxrss`` of the process, Linux) and its wall time in s
+    :raises RuntimeError: the command failed
+    """
+    start = time.perf_counter()
+    process = subprocess.Popen(list(argv), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)
+    stderr = process.stderr.read().decode(errors="replace") if process.stderr else ""
+    if process.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} failed ({process.returncode}): {stderr[-2000:]}")
+    return usage.ru_maxrss * 1024, time.perf_counter() - start
+
+
+def bench_vae_memory(
+    data_dirs: Sequence[str | os.PathLike], epochs: int = 1, batch_size: int = 100, device: str = "cpu"
+) -> list[dict[str, float]]:
+    """
+    Peak memory of ``sb3-wm train-vae`` (a subprocess each) on each rollout folder: flat when the data
+    pipeline streams.
+
+    :return: per folder: ``rollouts``, ``frames``, ``peak_rss_mb``, ``seconds``
+    """
+    results = []
+    with tempfile.TemporaryDirectory(prefix="sb3wm-bench-mem-") as tmp:
+        for i, data_dir in enumerate(data_dirs):
+            refs, _ = open_rollout_dirs(data_dir)
+            argv = [
+                sys.executable,
+                "-m",
+                "sb3_worldmodel.cli",
+                "train-vae",
+                "--data",
+                str(data_dir),
+                "--out",
+                str(Path(tmp) / f"vae{i}.pt"),
+                "--epochs",
+                str(epochs),
+                "--batch-size",
+                str(batch_size),
+                "--device",
+                device,
+                "--no-progress",
+            ]
+            rss, seconds = peak_rss_of_command(argv)
+            results.append(
+                {
+                    "rollouts": len(refs),
+                    "frames": sum(r.length + 1 for r in refs),
+                    "peak_rss_mb": rss / 2**20,
+                    "seconds": seconds,
+                }
+            )
+    return results
 
 
 SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {

@@ -3,11 +3,30 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
+from sb3_worldmodel._version import __version__
+from sb3_worldmodel.agents.folder import load_agent
+from sb3_worldmodel.agents.registry import ALGOS
+from sb3_worldmodel.agents.train import train_agent
+from sb3_worldmodel.bench import SECTIONS, run_bench
+from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
+from sb3_worldmodel.data.rollouts import RolloutWorkerError
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.evaluate import evaluate_folder
+from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.models.world_model import WorldModel, init_world_model
+from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
+from sb3_worldmodel.pipeline.config import PRESETS
+from sb3_worldmodel.pipeline.report import write_report
+from sb3_worldmodel.pipeline.stages import run_pipeline
+from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
+from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
 
 Handler = Callable[[argparse.Namespace], None]
 
@@ -16,7 +35,8 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
     """Shows every flag's default (unless the help names it, or there is none) and keeps line breaks."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
-        if action.default in (None, False, argparse.SUPPRESS) or "default" in (action.help or ""):
+        hidden = action.default is None or action.default is False or action.default == argparse.SUPPRESS
+        if hidden or "default" in (action.help or ""):
             return action.help or ""
         return super()._get_help_string(action)
 
@@ -34,10 +54,16 @@ def positive_int(text: str) -> int:
     return value
 
 
+def _default(source: Any, name: str) -> Any:
+    """The default of a config dataclass field or a function parameter: each default is written once, there."""
+    if dataclasses.is_dataclass(source):
+        field = next(f for f in dataclasses.fields(source) if f.name == name)
+        return field.default if field.default is not dataclasses.MISSING else field.default_factory()
+    return inspect.signature(source).parameters[name].default
+
+
 # --- init-wm ---------------------------------------------------------------------------------------------------
 def _init_wm(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.world_model import init_world_model
-
     init_world_model(args.seed).save(args.out)
     print(f"wrote an untrained world model to {args.out}")
 
@@ -47,14 +73,17 @@ def _register_init_wm(subparsers) -> None:
         subparsers, "init-wm", "Write an untrained (randomly initialised) world model (Experiment 1).", _init_wm
     )
     parser.add_argument("--out", required=True, help="checkpoint file to write")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random initialisation")
+    parser.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=_default(init_world_model, "seed"),
+        help="seed of the random initialisation",
+    )
 
 
 # --- info ------------------------------------------------------------------------------------------------------
 def _info(args: argparse.Namespace) -> None:
     import json
-
-    from sb3_worldmodel.world_model import WorldModel
 
     model = WorldModel.load(args.checkpoint)
     print(json.dumps({"config": model.config.to_dict(), "provenance": model.provenance}, indent=2, default=str))
@@ -67,16 +96,12 @@ def _register_info(subparsers) -> None:
 
 # --- bench -----------------------------------------------------------------------------------------------------
 def _bench(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.bench import SECTIONS, run_bench
-
     unknown = sorted(set(args.sections or []) - set(SECTIONS))
     if unknown:
         raise UserError(f"--sections: unknown section(s) {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
     markdown = run_bench(args.sections, quick=args.quick).to_markdown()
     print(markdown)
     if args.out:
-        from sb3_worldmodel.checkpoint import atomic_write
-
         atomic_write(args.out, lambda tmp: Path(tmp).write_text(markdown))
         print(f"wrote {args.out}")
 
@@ -105,7 +130,7 @@ def _add_backend_flags(parser: argparse.ArgumentParser, tasks: str) -> None:
     """``--backend``, ``--ray-address``, ``--task-timeout`` (see docs/scaling.md)."""
     parser.add_argument(
         "--backend",
-        choices=["process", "ray"],
+        choices=BACKENDS,
         help=f"where {tasks} run: local worker processes (default: process) or Ray actors on this machine or a "
         'cluster (pip install -e ".[ray]"; --workers then counts actors, None: one per cluster CPU); results are '
         "the same",
@@ -126,9 +151,7 @@ def _add_backend_flags(parser: argparse.ArgumentParser, tasks: str) -> None:
 
 
 def _backend(args: argparse.Namespace):
-    """The :class:`~sb3_worldmodel.evaluate.BackendConfig` of the backend flags."""
-    from sb3_worldmodel.evaluate import BackendConfig
-
+    """The :class:`~sb3_worldmodel.parallel.BackendConfig` of the backend flags."""
     return BackendConfig(args.backend or "process", args.ray_address, args.task_timeout)
 
 
@@ -154,8 +177,6 @@ class _one_line_warnings:
 
 
 def _train(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.agents import train_agent
-
     per_algo = {
         "timesteps": ("ppo", "ddpg"),
         "n_envs": ("ppo", "ddpg"),
@@ -211,7 +232,7 @@ def _register_train(subparsers) -> None:
         "agent folder; rerun the same command to resume.",
         _train,
     )
-    parser.add_argument("algo", choices=["cmaes", "ppo", "ddpg"], help="algorithm")
+    parser.add_argument("algo", choices=ALGOS, help="algorithm")
     obs = parser.add_mutually_exclusive_group(required=True)
     obs.add_argument("--wm", metavar="FILE", help="world-model checkpoint: agents read its [z, h] observations")
     obs.add_argument(
@@ -233,7 +254,7 @@ def _register_train(subparsers) -> None:
     parser.add_argument(
         "--n-envs", type=positive_int, metavar="E", help="ppo/ddpg: parallel envs; None: the config's (paper: 16)"
     )
-    parser.add_argument("--seed", type=_non_negative_int, default=0, help="run seed")
+    parser.add_argument("--seed", type=_non_negative_int, default=_default(train_agent, "seed"), help="run seed")
     parser.add_argument(
         "--config", metavar="FILE", help="YAML config over the paper's defaults (see train/agents/*.yaml)"
     )
@@ -258,7 +279,11 @@ def _register_train(subparsers) -> None:
     parser.add_argument(
         "--stock-env", action="store_true", help="gymnasium's CarRacing-v3 instead of the fast pixel-identical one"
     )
-    parser.add_argument("--device", default="auto", help="torch device of networks and world model (auto: CUDA if any)")
+    parser.add_argument(
+        "--device",
+        default=_default(train_agent, "device"),
+        help="torch device of networks and world model (auto: CUDA if any)",
+    )
     parser.add_argument(
         "--popsize", type=positive_int, help="cmaes: candidates per generation; None: the config's (paper: 16)"
     )
@@ -273,8 +298,6 @@ def _register_train(subparsers) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.evaluate import evaluate_folder
-
     with _one_line_warnings("evaluate"):
         result, path = evaluate_folder(
             args.agent_dir,
@@ -303,19 +326,31 @@ def _register_evaluate(subparsers) -> None:
         _evaluate,
     )
     parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`")
-    parser.add_argument("--episodes", type=int, default=100, help="number of episodes")
+    parser.add_argument(
+        "--episodes", type=int, default=_default(evaluate_folder, "episodes"), help="number of episodes"
+    )
     parser.add_argument(
         "--seed",
         type=_non_negative_int,
-        default=1_000_000,  # sb3_worldmodel.agents.EVAL_SEED (not imported here: `sb3-wm --help` stays fast)
+        default=_default(evaluate_folder, "seed"),
         help="first episode seed (the default range is disjoint from training, selection and collection seeds)",
     )
     parser.add_argument("--workers", type=_non_negative_int, help="worker processes; None: one per core, 0: in-process")
     parser.add_argument("--video", metavar="DIR", help="write mp4 videos of the first episode(s) there")
-    parser.add_argument("--video-episodes", type=_non_negative_int, default=1, help="episodes to film with --video")
+    parser.add_argument(
+        "--video-episodes",
+        type=_non_negative_int,
+        default=_default(evaluate_folder, "video_episodes"),
+        help="episodes to film with --video",
+    )
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of acting deterministically")
     parser.add_argument("--out", metavar="FILE", help="results JSON; None: AGENT_DIR/eval.json")
-    parser.add_argument("--which", choices=["best", "last"], default="best", help="model: selection winner or last")
+    parser.add_argument(
+        "--which",
+        choices=["best", "last"],
+        default=_default(evaluate_folder, "which"),
+        help="model: selection winner or last",
+    )
     parser.add_argument(
         "--max-steps", type=positive_int, metavar="T", help="cut episodes after T steps; None: CarRacing's 1000"
     )
@@ -345,8 +380,6 @@ def _fraction(text: str) -> float:
 
 
 def _collect(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.data import CollectConfig, RolloutWorkerError, collect_rollouts
-
     config = CollectConfig(
         out=args.out,
         rollouts=args.rollouts,
@@ -361,7 +394,7 @@ def _collect(args: argparse.Namespace) -> None:
     )
     try:
         with _one_line_warnings("collect"):
-            summary = collect_rollouts(config)
+            summary = collect_rollouts(config, load_policy=load_agent)
     except RolloutWorkerError as exc:  # a bug or a crash, not a user error: the worker's traceback helps
         print(f"sb3-wm collect: error: {exc}\n{exc.worker_traceback}", file=sys.stderr)
         print("sb3-wm collect: the rollouts already written are kept; run the same command to resume", file=sys.stderr)
@@ -384,7 +417,7 @@ def _register_collect(subparsers) -> None:
     parser.add_argument("--workers", type=positive_int, metavar="W", help="worker processes; None: one per CPU core")
     parser.add_argument(
         "--policy",
-        default="brownian",
+        default=_default(CollectConfig, "policy"),
         metavar="brownian|AGENT_DIR",
         help="brownian: the paper's random agent (a random walk in the action box); or an agent folder "
         "from `sb3-wm train`, acting deterministically",
@@ -399,7 +432,13 @@ def _register_collect(subparsers) -> None:
     parser.add_argument(
         "--max-steps", type=positive_int, metavar="T", help="cut rollouts after T steps; None: CarRacing's 1000"
     )
-    parser.add_argument("--seed", type=_non_negative_int, default=0, metavar="S", help="seed of the first rollout")
+    parser.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=_default(CollectConfig, "seed"),
+        metavar="S",
+        help="seed of the first rollout",
+    )
     parser.add_argument(
         "--stock-env", action="store_true", help="gymnasium's CarRacing-v3 instead of the fast pixel-identical one"
     )
@@ -418,44 +457,42 @@ def _print_training_result(result, what: str) -> None:
     )
 
 
-def _add_training_flags(parser: argparse.ArgumentParser, epochs: int, batch_size: int, lr: float) -> None:
+def _config_from_args(config_class: type, args: argparse.Namespace) -> Any:
+    """A config dataclass from the flags of the same names (``--no-progress``, ``--no-tensorboard`` negated)."""
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(config_class) if hasattr(args, f.name)}
+    values["progress"] = not args.no_progress
+    values["tensorboard"] = not args.no_tensorboard
+    return config_class(**values)
+
+
+def _add_training_flags(parser: argparse.ArgumentParser, config_class: type) -> None:
+    def default(name: str) -> Any:
+        return _default(config_class, name)
+
     parser.add_argument(
         "--data", required=True, nargs="+", metavar="DIR", help="rollout folder(s) written by `sb3-wm collect`"
     )
-    parser.add_argument("--epochs", type=positive_int, default=epochs, metavar="E", help="total epochs")
-    parser.add_argument("--batch-size", type=positive_int, default=batch_size, metavar="B", help="batch size")
-    parser.add_argument("--lr", type=_positive_float, default=lr, help="Adam learning rate")
-    parser.add_argument("--device", default="auto", help="torch device (auto: CUDA when available)")
+    parser.add_argument("--epochs", type=positive_int, default=default("epochs"), metavar="E", help="total epochs")
+    parser.add_argument(
+        "--batch-size", type=positive_int, default=default("batch_size"), metavar="B", help="batch size"
+    )
+    parser.add_argument("--lr", type=_positive_float, default=default("lr"), help="Adam learning rate")
+    parser.add_argument("--device", default=default("device"), help="torch device (auto: CUDA when available)")
     parser.add_argument(
         "--val-fraction",
         type=_fraction,
-        default=0.05,
+        default=default("val_fraction"),
         help="fraction of whole rollouts held out for validation (0: none, the best is by training loss)",
     )
-    parser.add_argument("--seed", type=_non_negative_int, default=0, metavar="S", help="seed (init, shuffling, split)")
+    parser.add_argument(
+        "--seed", type=_non_negative_int, default=default("seed"), metavar="S", help="seed (init, shuffling, split)"
+    )
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard scalars")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars or per-epoch lines")
 
 
 def _train_vae(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.vae import VAETrainConfig, train_vae
-
-    config = VAETrainConfig(
-        data=args.data,
-        out=args.out,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        device=args.device,
-        val_fraction=args.val_fraction,
-        max_frames=args.max_frames,
-        max_val_frames=args.max_val_frames,
-        seed=args.seed,
-        kl_tolerance=args.kl_tolerance,
-        chunk_rollouts=args.chunk_rollouts,
-        progress=not args.no_progress,
-        tensorboard=not args.no_tensorboard,
-    )
+    config = _config_from_args(VAETrainConfig, args)
     with _one_line_warnings("train-vae"):
         result = train_vae(config)
     _print_training_result(result, "VAE")
@@ -470,47 +507,34 @@ def _register_train_vae(subparsers) -> None:
         _train_vae,
     )
     parser.add_argument("--out", required=True, metavar="FILE", help="VAE checkpoint to write (the best epoch)")
-    _add_training_flags(parser, epochs=10, batch_size=100, lr=1e-4)
+    _add_training_flags(parser, VAETrainConfig)
     parser.add_argument(
         "--max-frames", type=positive_int, metavar="N", help="train on at most N frames per epoch; None: all"
     )
     parser.add_argument(
-        "--max-val-frames", type=positive_int, default=10_000, metavar="N", help="validate on at most N frames"
+        "--max-val-frames",
+        type=positive_int,
+        default=_default(VAETrainConfig, "max_val_frames"),
+        metavar="N",
+        help="validate on at most N frames",
     )
     parser.add_argument(
-        "--kl-tolerance", type=_non_negative_float, default=0.5, help="free bits: KL floor per latent dimension"
+        "--kl-tolerance",
+        type=_non_negative_float,
+        default=_default(VAETrainConfig, "kl_tolerance"),
+        help="free bits: KL floor per latent dimension",
     )
     parser.add_argument(
         "--chunk-rollouts",
         type=positive_int,
-        default=16,
+        default=_default(VAETrainConfig, "chunk_rollouts"),
         metavar="K",
         help="rollouts loaded and shuffled together (memory: ~12 MB per 1000-step rollout, x2 with prefetch)",
     )
 
 
 def _train_mdrnn(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.mdrnn import MDRNNTrainConfig, train_mdrnn
-
-    config = MDRNNTrainConfig(
-        data=args.data,
-        vae=args.vae,
-        out=args.out,
-        epochs=args.epochs,
-        seq_len=args.seq_len,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        device=args.device,
-        val_fraction=args.val_fraction,
-        max_sequences=args.max_sequences,
-        max_val_sequences=args.max_val_sequences,
-        seed=args.seed,
-        reward_weight=args.reward_weight,
-        done_weight=args.done_weight,
-        max_grad_norm=args.max_grad_norm,
-        progress=not args.no_progress,
-        tensorboard=not args.no_tensorboard,
-    )
+    config = _config_from_args(MDRNNTrainConfig, args)
     with _one_line_warnings("train-mdrnn"):
         result = train_mdrnn(config)
     _print_training_result(result, "world model")
@@ -526,16 +550,36 @@ def _register_train_mdrnn(subparsers) -> None:
     )
     parser.add_argument("--vae", required=True, metavar="FILE", help="VAE checkpoint from `sb3-wm train-vae`")
     parser.add_argument("--out", required=True, metavar="FILE", help="world-model checkpoint to write (the best)")
-    _add_training_flags(parser, epochs=20, batch_size=16, lr=1e-3)
-    parser.add_argument("--seq-len", type=positive_int, default=32, metavar="L", help="steps per training sequence")
+    _add_training_flags(parser, MDRNNTrainConfig)
+    parser.add_argument(
+        "--seq-len",
+        type=positive_int,
+        default=_default(MDRNNTrainConfig, "seq_len"),
+        metavar="L",
+        help="steps per training sequence",
+    )
     parser.add_argument(
         "--max-sequences", type=positive_int, metavar="N", help="train on at most N sequences per epoch; None: all"
     )
     parser.add_argument(
-        "--max-val-sequences", type=positive_int, default=2_000, metavar="N", help="validate on at most N sequences"
+        "--max-val-sequences",
+        type=positive_int,
+        default=_default(MDRNNTrainConfig, "max_val_sequences"),
+        metavar="N",
+        help="validate on at most N sequences",
     )
-    parser.add_argument("--reward-weight", type=_non_negative_float, default=1.0, help="weight of the reward MSE")
-    parser.add_argument("--done-weight", type=_non_negative_float, default=1.0, help="weight of the done BCE")
+    parser.add_argument(
+        "--reward-weight",
+        type=_non_negative_float,
+        default=_default(MDRNNTrainConfig, "reward_weight"),
+        help="weight of the reward MSE",
+    )
+    parser.add_argument(
+        "--done-weight",
+        type=_non_negative_float,
+        default=_default(MDRNNTrainConfig, "done_weight"),
+        help="weight of the done BCE",
+    )
     parser.add_argument(
         "--max-grad-norm", type=_positive_float, metavar="G", help="clip the gradient norm to G; None: no clipping"
     )
@@ -555,14 +599,10 @@ def _experiment_list(text: str) -> list[int]:
 
 
 def _pipeline(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.pipeline import run_pipeline
-
     run_pipeline(args.preset, args.config, args.out, args.experiments, progress=not args.no_progress)
 
 
 def _register_pipeline(subparsers) -> None:
-    from sb3_worldmodel.pipeline import PRESETS
-
     parser = _add(
         subparsers,
         "pipeline",
@@ -574,7 +614,7 @@ def _register_pipeline(subparsers) -> None:
     parser.add_argument(
         "--preset",
         choices=PRESETS,
-        default="quick",
+        default=_default(run_pipeline, "preset"),
         help="sizes: smoke (tests, ~3 min), quick (~15 min), cpu (~90 min on 2 cores), full (the paper's scale)",
     )
     parser.add_argument("--config", help="YAML file whose settings override the preset's (see train/presets/)")
@@ -586,8 +626,6 @@ def _register_pipeline(subparsers) -> None:
 
 
 def _report(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.report import write_report
-
     print(f"wrote {write_report(args.run_dir)}")
 
 
@@ -613,8 +651,6 @@ REGISTRARS = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sb3_worldmodel import __version__
-
     parser = argparse.ArgumentParser(
         prog="sb3-wm",
         description="World Models for Stable-Baselines3 agents on CarRacing-v3.",

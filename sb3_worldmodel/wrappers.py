@@ -12,7 +12,7 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.world_model import WorldModel
+from sb3_worldmodel.models.world_model import WorldModel
 
 FRAME_SHAPE = (96, 96, 3)
 

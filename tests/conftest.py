@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_worldmodel.world_model import init_world_model
+from sb3_worldmodel.models.world_model import init_world_model
 
 
 @pytest.fixture(scope="session")

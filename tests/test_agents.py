@@ -20,13 +20,13 @@ from sb3_worldmodel.agents import (
     StepDecaySchedule,
     load_agent,
     load_config,
-    make_raw_env,
     train_agent,
     wrap_pixels,
 )
+from sb3_worldmodel.data.preprocessing import Preprocessing
+from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
-from sb3_worldmodel.world_model import Preprocessing
 
 TRAIN_DIR = Path(__file__).resolve().parents[1] / "train" / "agents"
 # Short episodes, 2 in-process envs, a selection check every 100 steps on 2 episodes.

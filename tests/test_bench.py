@@ -1,6 +1,6 @@
 """`sb3-wm bench` runs and reports figures (their values are never asserted: timings belong to the bench)."""
 
-from sb3_worldmodel.bench import run_bench
+from sb3_worldmodel.bench import bench_env_steps, run_bench
 
 
 def test_bench_world_model_section_reports_every_row():
@@ -17,3 +17,7 @@ def test_bench_env_section_reports_the_ratio():
     report = run_bench(["env"], quick=True)
     ratio = [row for row in report.rows if row.name == "fast / stock"]
     assert len(ratio) == 1 and ratio[0].value > 0
+
+
+def test_bench_env_steps():
+    assert bench_env_steps(fast=True, steps=20, seed=0) > 0

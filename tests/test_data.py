@@ -33,8 +33,8 @@ from sb3_worldmodel.data import (
     save_series,
     split_rollouts,
 )
+from sb3_worldmodel.data.preprocessing import Preprocessing
 from sb3_worldmodel.envs import make_car_racing
-from sb3_worldmodel.world_model import Preprocessing
 
 STEPS = 50
 
@@ -242,20 +242,22 @@ def test_bad_collect_input_is_one_line(tmp_path, capsys):
 
 
 def test_collect_with_an_agent(tmp_path, wm_path):
-    agents = pytest.importorskip("sb3_worldmodel.agents", reason="sb3_worldmodel.agents has not landed yet")
-    from sb3_worldmodel.controller import LinearController
+    from sb3_worldmodel import agents
+    from sb3_worldmodel.agents import LinearController
+    from sb3_worldmodel.files import write_json
 
     agent_dir = tmp_path / "agent"
     agent_dir.mkdir()
     config = agents.CMAESConfig()
-    agents.write_json(agent_dir / agents.AGENT_FILE, agents.new_agent_info("cmaes", agent_dir, config, 0, wm_path))
+    write_json(agent_dir / agents.AGENT_FILE, agents.folder.new_agent_info("cmaes", agent_dir, config, 0, wm_path))
     rng = np.random.default_rng(0)
     LinearController(rng.normal(0, 0.1, (3, 288)), np.array([0.0, 1.0, 0.0])).save(
         agent_dir / agents.MODEL_FILES["cmaes"]["best"]
     )
     out = tmp_path / "rollouts"
     summary = collect_rollouts(
-        CollectConfig(str(out), rollouts=1, workers=1, policy=str(agent_dir), noise=0.1, max_steps=20, progress=False)
+        CollectConfig(str(out), rollouts=1, workers=1, policy=str(agent_dir), noise=0.1, max_steps=20, progress=False),
+        load_policy=agents.load_agent,
     )
     assert summary.collected == 1
     rollout = Rollout.load(out / rollout_name(0))

@@ -9,19 +9,18 @@ import numpy as np
 import pytest
 from gymnasium.envs.box2d.car_racing import PLAYFIELD, CarRacing
 
-from sb3_worldmodel import envs
 from sb3_worldmodel.envs import (
     DEFAULT_ENV_ID,
     FAST_ENV_ID,
     FAST_ENV_ID_QUALIFIED,
     STOCK_ENV_ID,
     FastCarRacing,
-    bench_env_steps,
     car_racing_source_hash,
     fast_env_supported,
     make_car_racing,
     resolve_env_id,
 )
+from sb3_worldmodel.envs import car_racing as envs
 
 
 def _rollout(env_id: str, seed: int, steps: int, policy: str = "random", render: bool = False, **kwargs):
@@ -213,7 +212,3 @@ def test_fallback_on_source_mismatch(monkeypatch):
         assert np.array_equal(fast.step(action)[0], stock.step(action)[0])
     fast.close()
     stock.close()
-
-
-def test_bench_env_steps():
-    assert bench_env_steps(fast=True, steps=20, seed=0) > 0

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from sb3_worldmodel import cli
-from sb3_worldmodel.agents import load_agent, train_agent
+from sb3_worldmodel.agents import AgentSpec, EpisodeRunner, load_agent, train_agent
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.evaluate import AgentSpec, EpisodeRunner, evaluate_agent, evaluate_folder
-from sb3_worldmodel.world_model import init_world_model
+from sb3_worldmodel.evaluate import evaluate_agent, evaluate_folder
+from sb3_worldmodel.models.world_model import init_world_model
 
 STEPS = 40  # episode length of every evaluation here
 

@@ -1,30 +1,89 @@
-"""`sb3-wm pipeline --preset smoke` end to end in a temporary folder, then again (every stage skipped)."""
+"""
+`sb3-wm pipeline --preset smoke` end to end in a temporary folder, then again (every stage skipped), from a wheel
+of the project installed outside the checkout: the presets and experiments ship inside the package.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.pipeline import PipelineConfig, load_pipeline_config, read_experiments
-from sb3_worldmodel.report import ALGOS, COLUMNS, agent_folder
+from sb3_worldmodel.pipeline.report import ALGOS, COLUMNS, agent_folder
 
-
-def run_smoke_pipeline(run_dir, *extra: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    """`sb3-wm pipeline --preset smoke --out RUN_DIR` in a subprocess."""
-    command = [sys.executable, "-m", "sb3_worldmodel.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir)]
-    return subprocess.run([*command, "--no-progress", *extra], capture_output=True, text=True, timeout=timeout)
+CHECKOUT = Path(__file__).resolve().parents[1]
+WHEEL_SOURCES = ("pyproject.toml", "README.md", "sb3_worldmodel", "train")
+"""What the wheel is built from (copied, so the build leaves nothing in the checkout)."""
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
+def wheel_install(tmp_path_factory) -> Path:
+    """The project built as a wheel and installed (without its dependencies, which are here) into a folder."""
+    tmp = tmp_path_factory.mktemp("wheel")
+    source = tmp / "source"
+    source.mkdir()
+    for name in WHEEL_SOURCES:
+        if (CHECKOUT / name).is_dir():
+            shutil.copytree(CHECKOUT / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(CHECKOUT / name, source / name)
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    build = subprocess.run(
+        [*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp / "dist"), str(source)],
+        capture_output=True,
+        text=True,
+    )
+    assert build.returncode == 0, build.stderr[-3000:]
+    (wheel,) = (tmp / "dist").glob("sb3_worldmodel-*.whl")
+    site = tmp / "site"
+    install = subprocess.run(
+        [*pip, "install", "--no-deps", "--target", str(site), str(wheel)], capture_output=True, text=True
+    )
+    assert install.returncode == 0, install.stderr[-3000:]
+    return site
+
+
+def run_smoke_pipeline(site: Path, run_dir, *extra: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """`sb3-wm pipeline --preset smoke --out RUN_DIR` in a subprocess, from the wheel in ``site``, run from the
+    run folder's parent (outside the checkout)."""
+    run_dir = Path(run_dir)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "sb3_worldmodel.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir)]
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    return subprocess.run(
+        [*command, "--no-progress", *extra],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=run_dir.parent,
+    )
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory, wheel_install):
     run_dir = tmp_path_factory.mktemp("pipeline") / "smoke"
-    first = run_smoke_pipeline(run_dir, timeout=600)
+    first = run_smoke_pipeline(wheel_install, run_dir, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
     return run_dir, first
+
+
+def test_the_wheel_is_what_runs(wheel_install, tmp_path):
+    probe = "import sb3_worldmodel.pipeline.config as c, sb3_worldmodel; print(sb3_worldmodel.__file__)"
+    env = {**os.environ, "PYTHONPATH": str(wheel_install)}
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert Path(run.stdout.strip()).is_relative_to(wheel_install)
+    presets = sorted(p.name for p in (wheel_install / "sb3_worldmodel" / "train" / "presets").glob("*.yaml"))
+    assert presets == ["cpu.yaml", "full.yaml", "quick.yaml", "smoke.yaml"]
 
 
 def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
@@ -43,20 +102,20 @@ def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
     assert "| CMA-ES |" in first.stdout  # the summary prints Table I
 
 
-def test_smoke_pipeline_rerun_skips_every_stage(smoke_run):
+def test_smoke_pipeline_rerun_skips_every_stage(smoke_run, wheel_install):
     run_dir, _ = smoke_run
     stages = len(list((run_dir / "stages").glob("*.json")))
-    again = run_smoke_pipeline(run_dir, timeout=300)
+    again = run_smoke_pipeline(wheel_install, run_dir, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("done already, skipped") == stages
     assert "0 stage(s) run" in again.stdout
 
 
-def test_run_folder_with_other_settings_is_refused(smoke_run, tmp_path):
+def test_run_folder_with_other_settings_is_refused(smoke_run, wheel_install, tmp_path):
     run_dir, _ = smoke_run
     other = tmp_path / "other.yaml"
     other.write_text("eval_episodes: 3\n")
-    run = run_smoke_pipeline(run_dir, "--config", str(other), timeout=120)
+    run = run_smoke_pipeline(wheel_install, run_dir, "--config", str(other), timeout=120)
     assert run.returncode == 2 and "eval_episodes" in run.stderr and "Traceback" not in run.stderr
 
 
@@ -79,3 +138,14 @@ def test_bad_pipeline_settings_are_named(tmp_path):
     bad.write_text("mdrnn: {seed: 3}\n")
     with pytest.raises(UserError, match="mdrnn: unknown or pipeline-set setting.*seed"):
         load_pipeline_config("smoke", bad)
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
+def test_the_device_setting_reaches_vae_training(tmp_path):
+    from sb3_worldmodel.pipeline import Pipeline
+
+    config = dataclasses.replace(load_pipeline_config("smoke", experiments=[2]), device="cuda", workers=1)
+    with pytest.raises(UserError, match="--device cuda: CUDA is not available"):
+        Pipeline(config, tmp_path / "run", progress=False).run()
+    assert (tmp_path / "run" / "stages" / "collect-wm1.json").is_file()  # it failed in train-vae, the next stage
+    assert not (tmp_path / "run" / "stages" / "train-vae-wm1.json").exists()

@@ -11,16 +11,17 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_worldmodel import mdrnn as mdrnn_module
-from sb3_worldmodel import vae as vae_module
-from sb3_worldmodel.checkpoint import file_sha256
 from sb3_worldmodel.cli import build_parser, main
 from sb3_worldmodel.data import CollectConfig, Rollout, SequenceDataset, collect_rollouts, open_rollout_dirs
 from sb3_worldmodel.envs import make_car_racing
 from sb3_worldmodel.errors import NonFiniteLossError
-from sb3_worldmodel.mdrnn import MDRNNTrainConfig, encode_rollouts, latent_cache_dir, train_mdrnn
-from sb3_worldmodel.vae import VAETrainConfig, load_vae, train_vae
-from sb3_worldmodel.world_model import WorldModel
+from sb3_worldmodel.files import file_sha256
+from sb3_worldmodel.models.vae import load_vae
+from sb3_worldmodel.models.world_model import WorldModel
+from sb3_worldmodel.training import mdrnn as mdrnn_module
+from sb3_worldmodel.training import vae as vae_module
+from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, encode_rollouts, latent_cache_dir, train_mdrnn
+from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
 from sb3_worldmodel.wrappers import WorldModelObsWrapper
 
 STEPS = 50

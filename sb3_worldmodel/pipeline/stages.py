@@ -14,142 +14,23 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from sb3_worldmodel.checkpoint import atomic_write, read_yaml
+from sb3_worldmodel.agents.folder import AGENT_FILE, load_agent
+from sb3_worldmodel.agents.train import train_agent
+from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.evaluate import evaluate_folder
+from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.models.world_model import init_world_model
+from sb3_worldmodel.pipeline.config import PipelineConfig, load_pipeline_config, read_experiments
+from sb3_worldmodel.pipeline.report import agent_folder, write_report
+from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
+from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
 
-TRAIN_DIR = Path(__file__).resolve().parents[1] / "train"
-PRESETS = ("smoke", "quick", "cpu", "full")
 WM1_SEED, WM2_RANDOM_SEED, WM2_POLICY_SEED = 0, 200_000, 300_000
 """First rollout seed of each data set: disjoint ranges, and disjoint from evaluation's 1_000_000 and up."""
-
-
-_SET_BY_PIPELINE = {"data", "out", "vae", "seed", "progress", "device"}
-"""Training settings the pipeline fills in itself (not allowed in a preset's vae/mdrnn sections)."""
-
-
-@dataclass
-class PipelineConfig:
-    """Everything one pipeline run does. A preset (train/presets/NAME.yaml) fills it; --config overrides it."""
-
-    preset: str = "quick"
-    """Name of the preset this config came from (recorded in the report)."""
-    experiments: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6])
-    """Experiments to run (train/experiments/N_*.yaml); the stages they need run too (3 and 6 need 2's controller)."""
-    seed: int = 0
-    """Seed of agent training (data seeds are fixed ranges; evaluation seeds start at 1,000,000)."""
-    workers: int | None = None
-    """Worker processes of collection and evaluation (None: one per CPU core)."""
-    fast_env: bool = True
-    """Run the fast pixel-identical CarRacing-v3 everywhere (False: gymnasium's own)."""
-    wm1_rollouts: int = 10_000
-    """Random (Brownian) rollouts WM1 is trained on (the paper: 10,000)."""
-    wm2_random_rollouts: int = 1_000
-    """Random rollouts in WM2's data (the paper: 1,000)."""
-    wm2_policy_rollouts: int = 1_000
-    """Rollouts of the WM1 CMA-ES controller in WM2's data (the paper: 1,000)."""
-    policy_noise: float = 0.0
-    """Std of Gaussian noise added to the controller's actions while collecting WM2's policy rollouts."""
-    rollout_max_steps: int | None = None
-    """Cut collected rollouts after this many steps (None: CarRacing's 1000)."""
-    vae: dict[str, Any] = field(default_factory=dict)
-    """Overrides of VAE training (`sb3-wm train-vae` flags as fields: epochs, batch_size, max_frames, ...)."""
-    mdrnn: dict[str, Any] = field(default_factory=dict)
-    """Overrides of MDRNN training (epochs, seq_len, batch_size, ...)."""
-    agents: dict[str, dict[str, Any]] = field(default_factory=dict)
-    """Per algorithm (cmaes, ppo, ddpg), overrides of the paper's settings (the defaults of the config classes in
-    sb3_worldmodel.agents, which train/agents/ALGO.yaml document)."""
-    eval_episodes: int = 100
-    """Episodes of each final evaluation (fixed seeds 1,000,000 ...; Table I: 100)."""
-    eval_max_episode_steps: int | None = None
-    """Cut evaluation episodes after this many steps (None: CarRacing's 1000). For smoke runs only."""
-    device: str = "auto"
-    """Torch device of world-model and agent training ("auto": CUDA when available)."""
-    backend: str = "process"
-    """Where collection, CMA-ES candidates and evaluation episodes run: "process" or "ray" (docs/scaling.md)."""
-    ray_address: str | None = None
-    """Ray cluster to join (None: RAY_ADDRESS if set, else a local Ray)."""
-    task_timeout: float | None = None
-    """Ray: seconds a task may run before it is retried on another worker."""
-
-    def backend_config(self):
-        """The :class:`~sb3_worldmodel.evaluate.BackendConfig` of these settings."""
-        from sb3_worldmodel.evaluate import BackendConfig
-
-        return BackendConfig(self.backend, self.ray_address, self.task_timeout)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str) -> PipelineConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise UserError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        config = cls(**data)
-        config.backend_config()  # a bad backend setting fails here, before any stage runs
-        bad = sorted(set(config.experiments) - set(range(1, 7)))
-        if bad:
-            raise UserError(f"{where}: experiments must be among 1-6, got {bad}")
-        unknown_algos = sorted(set(config.agents) - {"cmaes", "ppo", "ddpg"})
-        if unknown_algos:
-            raise UserError(f"{where}: agents: unknown algorithm(s) {', '.join(unknown_algos)}")
-        from sb3_worldmodel.mdrnn import MDRNNTrainConfig
-        from sb3_worldmodel.vae import VAETrainConfig
-
-        for section, settings, config_class in (
-            ("vae", config.vae, VAETrainConfig),
-            ("mdrnn", config.mdrnn, MDRNNTrainConfig),
-        ):
-            allowed = {f.name for f in dataclasses.fields(config_class)} - _SET_BY_PIPELINE
-            unknown = sorted(set(settings) - allowed)
-            if unknown:
-                raise UserError(
-                    f"{where}: {section}: unknown or pipeline-set setting(s) {', '.join(unknown)}; "
-                    f"allowed: {', '.join(sorted(allowed))}"
-                )
-        return config
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def load_pipeline_config(
-    preset: str = "quick", config_file: str | os.PathLike | None = None, experiments: list[int] | None = None
-) -> PipelineConfig:
-    """The preset's settings, overridden by ``config_file`` and then by ``experiments``."""
-    if preset not in PRESETS:
-        raise UserError(f"--preset: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    preset_file = TRAIN_DIR / "presets" / f"{preset}.yaml"
-    if not preset_file.is_file():
-        raise UserError(
-            f"preset '{preset}': {preset_file} not found; the pipeline reads train/ from a checkout of the project "
-            '(pip install -e ".[dev]" in a clone)'
-        )
-    data = read_yaml(preset_file)
-    data["preset"] = preset
-    where = f"preset '{preset}'"
-    if config_file is not None:
-        override = read_yaml(Path(config_file))
-        for key, value in override.items():  # one level of merging for the nested sections
-            if isinstance(value, dict) and isinstance(data.get(key), dict):
-                data[key] = {**data[key], **value}
-            else:
-                data[key] = value
-        where = f"config '{config_file}'"
-    if experiments is not None:
-        data["experiments"] = experiments
-    return PipelineConfig.from_dict(data, where)
-
-
-def read_experiments() -> dict[int, dict[str, Any]]:
-    """train/experiments/*.yaml by experiment number."""
-    experiments = {}
-    for path in sorted((TRAIN_DIR / "experiments").glob("*.yaml")):
-        data = read_yaml(path)
-        experiments[int(data["experiment"])] = data
-    return experiments
 
 
 @dataclass
@@ -218,8 +99,6 @@ class Pipeline:
 
     # --- stages ------------------------------------------------------------------------------------------------
     def _collect(self, name: str, out: Path, rollouts: int, seed: int, policy: str = "brownian", noise=None) -> None:
-        from sb3_worldmodel.data import CollectConfig, collect_rollouts
-
         def run() -> tuple[int, str]:
             summary = collect_rollouts(
                 CollectConfig(
@@ -233,16 +112,14 @@ class Pipeline:
                     stock_env=not self.config.fast_env,
                     progress=self.progress,
                     backend=self.config.backend_config(),
-                )
+                ),
+                load_policy=load_agent,
             )
             return summary.frames, str(summary)
 
         self._stage(name, run)
 
     def _world_model(self, tag: str, data_dirs: list[Path]) -> Path:
-        from sb3_worldmodel.mdrnn import MDRNNTrainConfig, train_mdrnn
-        from sb3_worldmodel.vae import VAETrainConfig, train_vae
-
         folder = self.run_dir / tag
         vae_path, wm_path = folder / "vae.pt", folder / "world_model.pt"
         data = [str(d) for d in data_dirs]
@@ -250,7 +127,12 @@ class Pipeline:
         def run_vae() -> tuple[None, str]:
             result = train_vae(
                 VAETrainConfig(
-                    data=data, out=str(vae_path), seed=self.config.seed, progress=self.progress, **self.config.vae
+                    data=data,
+                    out=str(vae_path),
+                    seed=self.config.seed,
+                    progress=self.progress,
+                    device=self.config.device,
+                    **self.config.vae,
                 )
             )
             return None, f"best epoch {result.best_epoch} of {result.epochs}, validation loss {result.best_loss:.4g}"
@@ -274,10 +156,6 @@ class Pipeline:
         return wm_path
 
     def _agent(self, algo: str, column: str, world_model: Path | None) -> Path:
-        from sb3_worldmodel.agents import train_agent
-        from sb3_worldmodel.evaluate import evaluate_folder
-        from sb3_worldmodel.report import agent_folder
-
         agent_dir = self.run_dir / "agents" / agent_folder(algo, column)
         overrides = dict(self.config.agents.get(algo, {}))
         overrides.setdefault("fast_env", self.config.fast_env)
@@ -296,7 +174,7 @@ class Pipeline:
                 progress_bar=self.progress,
                 backend=self.config.backend_config() if algo == "cmaes" else None,
             )
-            info = json.loads((agent_dir / "agent.json").read_text())
+            info = json.loads((agent_dir / AGENT_FILE).read_text())
             return info.get("env_frames"), f"agent folder {agent_dir}"
 
         def run_evaluate() -> tuple[int, str]:
@@ -316,9 +194,6 @@ class Pipeline:
     # --- the whole run -----------------------------------------------------------------------------------------
     def run(self) -> Path:
         """Run every stage the chosen experiments need (skipping completed ones); return the report's path."""
-        from sb3_worldmodel.report import write_report
-        from sb3_worldmodel.world_model import init_world_model
-
         self._prepare()
         experiments = read_experiments()
         chosen = sorted(set(self.config.experiments))

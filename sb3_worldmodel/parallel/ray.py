@@ -1,8 +1,10 @@
 """
 ``--backend ray``: CMA-ES candidates, evaluation episodes and rollouts on Ray actors, on this machine or a cluster.
 
-Imported only when the Ray backend is chosen; the rest of the package never imports Ray (an optional extra:
-``pip install -e ".[ray]"``).
+Imported only when the Ray backend is chosen, and the only module that imports Ray (an optional extra:
+``pip install -e ".[ray]"``). Its users bring their own work: :class:`ActorPool` runs ``task(state, item)`` on
+actors that each ran ``build()`` once (the episode runner of :mod:`sb3_worldmodel.agents.episodes`, the rollout
+collector of :mod:`sb3_worldmodel.data.collect`).
 
 Like a pool worker, each actor builds its env and loads the world model or agent once, then runs one task at a
 time: one episode or one rollout, a function of its seed alone, so results equal the process backend's whichever
@@ -20,7 +22,6 @@ the task's name.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import os
 import socket
@@ -28,10 +29,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from sb3_worldmodel.errors import UserError
 
@@ -41,14 +39,7 @@ try:
 except ImportError:
     raise UserError('--backend ray needs Ray, which is not installed: pip install -e ".[ray]"') from None
 
-from sb3_worldmodel.evaluate import (
-    AgentSpec,
-    BackendConfig,
-    EpisodeTask,
-    _episode,
-    episode_tasks,
-    stack_results,
-)
+from sb3_worldmodel.parallel.backend import BackendConfig
 
 
 def _first_line(exc: BaseException) -> str:
@@ -127,13 +118,16 @@ def cluster_cpus() -> int:
 
 
 class _Worker:
-    """Base of the actors: builds its state once; an error while building is raised by ``ready`` with its type."""
+    """
+    An actor: builds its state once (an env and an agent or a world model, a rollout collector), then runs
+    ``task(state, item)`` for each item it is sent. An error while building is raised by ``ready`` with its type.
+    """
 
-    def __init__(self, build: Callable[[], Any]) -> None:
+    def __init__(self, build: Callable[[], Any], task: Callable[[Any, Any], Any]) -> None:
         import torch
 
         torch.set_num_threads(1)  # one actor per CPU already, as in the process pools
-        self.state, self.error = None, None
+        self.task, self.state, self.error = task, None, None
         try:
             self.state = build()
         except Exception as exc:  # raised from ready(): Ray would otherwise report a dead actor, not the cause
@@ -144,37 +138,8 @@ class _Worker:
             raise self.error
         return ray.util.get_node_ip_address()
 
-
-class EpisodeWorker(_Worker):
-    """Actor: one env (+ agent) built from an :class:`AgentSpec`; runs episodes."""
-
-    def __init__(self, spec: AgentSpec) -> None:
-        super().__init__(spec.build)
-
-    def episode(self, task: EpisodeTask) -> tuple[float, int]:
-        agent, env = self.state
-        return _episode(agent, env, task)
-
-
-class RolloutWorker(_Worker):
-    """Actor: one collector (env, agent policy); returns each rollout as .npz bytes for the driver to write."""
-
-    def __init__(self, spec: Any) -> None:
-        def build():
-            import cv2
-
-            from sb3_worldmodel.data import _Collector
-
-            cv2.setNumThreads(1)
-            return _Collector(spec)
-
-        super().__init__(build)
-
-    def collect(self, seed: int) -> tuple[dict[str, Any], bytes]:
-        from sb3_worldmodel.data import _manifest_entry
-
-        rollout = self.state.rollout(seed)
-        return _manifest_entry(rollout, self.state.spec.policy), rollout.to_bytes()
+    def run(self, item: Any) -> Any:
+        return self.task(self.state, item)
 
 
 @dataclass
@@ -191,18 +156,19 @@ class _Slot:
 
 class ActorPool:
     """
-    ``size`` actors of one class, each built once; runs named tasks on them with resubmission on failure.
+    ``size`` actors, each building its state once with ``build()``; runs ``task(state, item)`` for named items on
+    them, with resubmission on failure.
 
-    :param worker_cls: the actor class (a plain class, made a Ray actor here)
-    :param args: its constructor arguments (put in the object store once for all actors)
+    :param build: makes an actor's state (picklable: it travels to the actors)
+    :param task: runs one item on a state (picklable)
     :param size: number of actors
     :param backend: task timeout and attempts
     """
 
-    def __init__(self, worker_cls: type, args: tuple, size: int, backend: BackendConfig) -> None:
+    def __init__(self, build: Callable[[], Any], task: Callable[[Any, Any], Any], size: int, backend: BackendConfig):
         # Restarts are ours (a fresh actor, placed wherever Ray finds a CPU), so Ray's own are off.
-        self._cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(worker_cls)
-        self._args = [ray.put(arg) for arg in args]
+        self._cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_Worker)
+        self._args = [ray.put(build), ray.put(task)]
         self.timeout, self.start_timeout = backend.timeout, backend.start_timeout
         self.max_attempts = backend.max_attempts
         self.retries = 0
@@ -218,9 +184,9 @@ class ActorPool:
         _kill(slot.actor)
         self._start(slot)
 
-    def imap_unordered(self, method: str, tasks: Sequence[Any], names: Sequence[str]) -> Iterator[tuple[int, Any]]:
+    def imap_unordered(self, tasks: Sequence[Any], names: Sequence[str]) -> Iterator[tuple[int, Any]]:
         """
-        Run ``actor.method(task)`` for every task; yield (task index, result) as they finish.
+        Run every task on an actor; yield (task index, result) as they finish.
 
         :param names: one per task, for errors ("rollout 3 (seed 3)")
         :raises RayTaskFailedError: a task raised, or failed ``max_attempts`` times
@@ -234,7 +200,7 @@ class ActorPool:
                 for slot in self.slots:
                     if slot.ready and slot.task is None and pending:
                         slot.task = pending.popleft()
-                        slot.ref = getattr(slot.actor, method).remote(tasks[slot.task])
+                        slot.ref = slot.actor.run.remote(tasks[slot.task])
                         slot.since = time.monotonic()
                 waiting = {slot.ref: slot for slot in self.slots if slot.ref is not None}
                 # Running tasks time out; actors still starting only while none is ready: the others may wait
@@ -309,109 +275,34 @@ class ActorPool:
         self.slots = []
 
 
-class RayEpisodeRunner:
+class RayWorkers(ActorPool):
     """
-    :class:`~sb3_worldmodel.evaluate.EpisodeRunner` on Ray actors: same ``run``, same results.
+    An :class:`ActorPool` on a Ray connection, which it opens when this process has none (then ``close`` shuts
+    both down): what the episode runner and the rollout collector run on.
 
-    :param spec: what each actor builds once (an agent folder, or a world-model env for CMA-ES candidates)
+    :param build: makes an actor's state (picklable)
+    :param task: runs one item on a state (picklable)
     :param workers: actors (None: one per cluster CPU, at most ``max_workers``)
     :param backend: cluster address, task timeout and attempts
-    :param max_workers: cap on the default number of actors (the tasks of one ``run``)
+    :param max_workers: cap on the default number of actors (the tasks of one run)
     """
 
     def __init__(
-        self, spec: AgentSpec, workers: int | None, backend: BackendConfig, max_workers: int | None = None
+        self,
+        build: Callable[[], Any],
+        task: Callable[[Any, Any], Any],
+        workers: int | None,
+        backend: BackendConfig,
+        max_workers: int | None = None,
     ) -> None:
-        # Actors may run in another working directory (or on another node): give them absolute paths.
-        spec = dataclasses.replace(
-            spec,
-            agent_dir=None if spec.agent_dir is None else str(Path(spec.agent_dir).resolve()),
-            world_model=None if spec.world_model is None else str(Path(spec.world_model).resolve()),
-        )
         self._owns_ray = connect(backend.ray_address)
         if workers is None:
             workers = min(cluster_cpus(), max_workers or cluster_cpus())
         self.workers = workers
-        self.pool = ActorPool(EpisodeWorker, (spec,), workers, backend)
-
-    def run(
-        self, seeds: Sequence[int], deterministic: bool = True, params: Sequence[np.ndarray] | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """
-        :param seeds: episode seeds
-        :param params: linear-controller parameter vectors: every one plays every seed
-        :return: returns and lengths, shape (len(seeds),), or (len(params), len(seeds)) with ``params``
-        """
-        tasks, shape = episode_tasks(seeds, deterministic, params)
-        if params is None:
-            names = [f"episode seed {seed}" for seed, _, _ in tasks]
-        else:
-            names = [f"candidate {i // len(seeds)} on episode seed {seed}" for i, (seed, _, _) in enumerate(tasks)]
-        results: list[Any] = [None] * len(tasks)
-        for index, result in self.pool.imap_unordered("episode", tasks, names):
-            results[index] = result
-        return stack_results(results, shape)
+        super().__init__(build, task, workers, backend)
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.close()
-            self.pool = None
-        if self._owns_ray:
-            ray.shutdown()
-            self._owns_ray = False
-
-    def __enter__(self) -> RayEpisodeRunner:
-        return self
-
-    def __exit__(self, *exc_info) -> None:
-        self.close()
-
-
-class RayRolloutCollector:
-    """
-    Rollouts collected on Ray actors and written into ``spec.out`` here, in the driver (atomically), as they finish:
-    an iterator of manifest entries (with ``bytes``), like the process pool's.
-
-    :param spec: the collector spec of :mod:`sb3_worldmodel.data` (output folder, policy, noise, env)
-    :param todo: (rollout index, seed) pairs
-    :param workers: actors (None: one per cluster CPU, at most one per rollout)
-    :param backend: cluster address, task timeout and attempts
-    :raises RolloutWorkerError: (while iterating) a rollout failed: its index, its seed and the cause
-    """
-
-    def __init__(self, spec: Any, todo: Sequence[tuple[int, int]], workers: int | None, backend: BackendConfig) -> None:
-        self.spec, self.todo = spec, list(todo)
-        self._owns_ray = connect(backend.ray_address)
-        self.workers = workers or min(cluster_cpus(), len(self.todo))
-        self.pool: ActorPool | None = ActorPool(RolloutWorker, (spec,), self.workers, backend)
-        self._entries = self._run()
-
-    def _run(self) -> Iterator[dict[str, Any]]:
-        from sb3_worldmodel.checkpoint import atomic_write
-        from sb3_worldmodel.data import RolloutWorkerError, rollout_name
-
-        names = [f"rollout {index} (seed {seed})" for index, seed in self.todo]
-        seeds = [seed for _, seed in self.todo]
-        try:
-            for index, (entry, data) in self.pool.imap_unordered("collect", seeds, names):
-                path = Path(self.spec.out) / rollout_name(seeds[index])
-                atomic_write(path, lambda tmp, data=data: Path(tmp).write_bytes(data))
-                entry["bytes"] = os.path.getsize(path)
-                yield entry
-        except RayTaskFailedError as exc:
-            raise RolloutWorkerError(str(exc), exc.remote_traceback) from None
-
-    def __iter__(self) -> Iterator[dict[str, Any]]:
-        return self._entries
-
-    def __next__(self) -> dict[str, Any]:
-        return next(self._entries)
-
-    def close(self) -> None:
-        self._entries.close()
-        if self.pool is not None:
-            self.pool.close()
-            self.pool = None
+        super().close()
         if self._owns_ray:
             ray.shutdown()
             self._owns_ray = False

@@ -10,12 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from sb3_worldmodel.checkpoint import atomic_write
+from sb3_worldmodel.agents.registry import SB3_ALGORITHMS, TITLES
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.files import atomic_write
 
-ALGOS = ("cmaes", "ddpg", "ppo")
+ALGOS = ("cmaes", *sorted(SB3_ALGORITHMS))
+"""Rows of Table I: CMA-ES, then the SB3 algorithms alphabetically (the paper's order: CMA-ES, DDPG, PPO)."""
 COLUMNS = ("baseline", "wm1", "wm2")
-ALGO_NAMES = {"cmaes": "CMA-ES", "ddpg": "DDPG", "ppo": "PPO"}
+ALGO_NAMES = TITLES
 COLUMN_NAMES = {"baseline": "baseline", "wm1": "WM1", "wm2": "WM2"}
 # Table I of "World Models for Deep Reinforcement Learning" (CarRacing-v0, 100 trials).
 PAPER_TABLE = {
@@ -66,7 +68,8 @@ def table_one(run_dir: Path) -> list[list[str]]:
     for algo in ALGOS:
         cells = [ALGO_NAMES[algo]]
         for index, column in enumerate(COLUMNS):
-            cells += [_cell(read_eval(run_dir / "agents" / agent_folder(algo, column))), PAPER_TABLE[algo][index]]
+            paper = PAPER_TABLE[algo][index] if algo in PAPER_TABLE else "-"
+            cells += [_cell(read_eval(run_dir / "agents" / agent_folder(algo, column))), paper]
         rows.append(cells)
     return rows
 
@@ -103,7 +106,7 @@ def _figure_training(run_dir: Path, path: Path, window: int = 100) -> bool:
     import matplotlib.pyplot as plt
 
     panels = []
-    for algo in ("ddpg", "ppo"):
+    for algo in sorted(SB3_ALGORITHMS):
         curves = []
         for column in COLUMNS:
             csv_path = run_dir / "agents" / agent_folder(algo, column) / "episodes.csv"

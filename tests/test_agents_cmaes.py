@@ -12,8 +12,15 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_worldmodel import cli
-from sb3_worldmodel.agents import SEED_LIMIT, TRAIN_SEED_BASE, make_raw_env, train_agent
-from sb3_worldmodel.controller import LinearController, generation_seeds, squash_actions
+from sb3_worldmodel.agents import (
+    SEED_LIMIT,
+    TRAIN_SEED_BASE,
+    LinearController,
+    generation_seeds,
+    squash_actions,
+    train_agent,
+)
+from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
 from sb3_worldmodel.wrappers import WorldModelObsWrapper

@@ -18,12 +18,12 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from sb3_worldmodel import cli  # noqa: E402
-from sb3_worldmodel.agents import load_config  # noqa: E402
-from sb3_worldmodel.controller import LinearController, train_cmaes  # noqa: E402
+from sb3_worldmodel.agents import AgentSpec, LinearController, load_config, make_runner, train_cmaes  # noqa: E402
+from sb3_worldmodel.agents.episodes import RayEpisodeRunner  # noqa: E402
 from sb3_worldmodel.data import CollectConfig, Rollout, collect_rollouts, read_manifest, rollout_name  # noqa: E402
 from sb3_worldmodel.errors import UserError  # noqa: E402
-from sb3_worldmodel.evaluate import AgentSpec, BackendConfig, make_runner  # noqa: E402
-from sb3_worldmodel.ray_backend import RayEpisodeRunner, RayTaskFailedError, check_address  # noqa: E402
+from sb3_worldmodel.parallel import BackendConfig  # noqa: E402
+from sb3_worldmodel.parallel.ray import RayTaskFailedError, check_address  # noqa: E402
 
 # Ray workers cannot import this test module: ship its classes (the failing specs below) by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -227,7 +227,7 @@ def test_core_never_imports_ray_and_asks_to_install_it(wm_path, tmp_path):
         import sb3_worldmodel
         from sb3_worldmodel import cli
         from sb3_worldmodel.data import CollectConfig, collect_rollouts
-        from sb3_worldmodel.evaluate import AgentSpec, make_runner
+        from sb3_worldmodel.agents import AgentSpec, make_runner
 
         with make_runner(AgentSpec(world_model={wm_path!r}, max_episode_steps=5), 1) as runner:
             runner.run([1, 2], params=[[0.0] * 867])

@@ -1,4 +1,4 @@
-"""A fast CarRacing-v3 with bit-identical observations, and the project's env factory.
+"""A fast CarRacing-v3 with bit-identical observations (the env factory is :mod:`sb3_worldmodel.envs.factory`).
 
 Stock ``CarRacing-v3`` spends ~97% of a step rendering: every road and grass polygon is rotated and culled
 in Python, a 1000x800 background polygon is scan-converted every frame, the score font is loaded from disk
@@ -21,9 +21,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
-import time
 import warnings
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -31,21 +29,6 @@ import pygame
 from gymnasium.envs.box2d import car_racing as _cr
 from gymnasium.envs.box2d.car_racing import CarRacing, FrictionDetector
 from pygame import gfxdraw
-
-__all__ = [
-    "CAR_RACING_SOURCE_SHA256",
-    "DEFAULT_ENV_ID",
-    "FAST_ENV_ID",
-    "FAST_ENV_ID_QUALIFIED",
-    "STOCK_ENV_ID",
-    "VERIFIED_GYMNASIUM",
-    "FastCarRacing",
-    "bench_env_steps",
-    "car_racing_source_hash",
-    "fast_env_supported",
-    "make_car_racing",
-    "resolve_env_id",
-]
 
 STOCK_ENV_ID = "CarRacing-v3"
 FAST_ENV_ID = "sb3_worldmodel/CarRacingFast-v3"
@@ -184,20 +167,6 @@ def resolve_env_id(fast: bool, *, source_hash: str | None = None, expected: str 
         return FAST_ENV_ID
     _warn_once(_source_mismatch_message())
     return STOCK_ENV_ID
-
-
-def make_car_racing(fast: bool = True, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
-    """
-    Create CarRacing-v3 (``gym.make``, so with the usual TimeLimit of 1000 steps).
-
-    :param fast: use :class:`FastCarRacing` (identical observations, ~3.5x the steps/s) when the installed
-        gymnasium matches the verified one, else stock ``CarRacing-v3``.
-    :param render_mode: ``None``, ``"rgb_array"``, ``"state_pixels"`` or ``"human"``.
-    :param kwargs: forwarded to ``gym.make`` (``continuous``, ``domain_randomize``, ``lap_complete_percent``,
-        ``max_episode_steps``, ...).
-    :return: the environment.
-    """
-    return gym.make(resolve_env_id(fast), render_mode=render_mode, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -478,7 +447,7 @@ class FastCarRacing(CarRacing):
 
 
 # --------------------------------------------------------------------------------------------------------------
-# Registration and benchmark
+# Registration
 # --------------------------------------------------------------------------------------------------------------
 def _register() -> None:
     if FAST_ENV_ID in gym.registry:
@@ -486,34 +455,10 @@ def _register() -> None:
     stock = gym.spec(STOCK_ENV_ID)
     gym.register(
         id=FAST_ENV_ID,
-        entry_point="sb3_worldmodel.envs:FastCarRacing",
+        entry_point="sb3_worldmodel.envs.car_racing:FastCarRacing",
         max_episode_steps=stock.max_episode_steps,
         reward_threshold=stock.reward_threshold,
     )
 
 
 _register()
-
-
-def bench_env_steps(fast: bool, steps: int = 500, seed: int = 0) -> float:
-    """
-    Measure environment steps per second (one process, random actions, resets on episode end).
-
-    :param fast: benchmark :class:`FastCarRacing` (via :func:`make_car_racing`) rather than stock CarRacing-v3.
-    :param steps: number of timed ``env.step`` calls (resets in between are timed too).
-    :param seed: seed for the track and the actions.
-    :return: steps per second.
-    """
-    env = make_car_racing(fast=fast)
-    try:
-        env.reset(seed=seed)
-        env.action_space.seed(seed)
-        start = time.perf_counter()
-        for _ in range(steps):
-            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            if terminated or truncated:
-                env.reset()
-        elapsed = time.perf_counter() - start
-    finally:
-        env.close()
-    return steps / elapsed

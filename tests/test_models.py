@@ -11,9 +11,9 @@ import torch
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
 from sb3_worldmodel import CheckpointError, ConvVAE, Preprocessing, WorldModel, gmm_nll, init_world_model, vae_loss
-from sb3_worldmodel.checkpoint import FORMAT_VERSION, save_checkpoint
-from sb3_worldmodel.mdrnn import MDRNN, mdrnn_loss
-from sb3_worldmodel.vae import frames_to_tensor
+from sb3_worldmodel.models.checkpoint import FORMAT_VERSION, save_checkpoint
+from sb3_worldmodel.models.mdrnn import MDRNN, mdrnn_loss
+from sb3_worldmodel.models.vae import frames_to_tensor
 
 
 def test_vae_shapes():
@@ -116,7 +116,7 @@ def test_checkpoints_get_the_mode_of_a_plain_file(tmp_path):
 
 
 def test_preprocessing_crop_and_resize_recorded(tmp_path, car_frames):
-    from sb3_worldmodel.world_model import WorldModelConfig
+    from sb3_worldmodel.models.world_model import WorldModelConfig
 
     config = WorldModelConfig(preprocessing=Preprocessing(crop=[0, 84, 0, 96]))
     out = config.preprocessing(car_frames[:2])

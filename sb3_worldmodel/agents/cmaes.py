@@ -1,9 +1,8 @@
 """
-The World Models controller: a linear map a = W [z, h] + b (867 parameters for 288-d observations and 3
-actions), trained with CMA-ES (pycma, ask/tell) on episode returns.
+CMA-ES (pycma, ask/tell) on the World Models controller a = W [z, h] + b (:mod:`.controller`), on episode returns.
 
 Candidates are scored in a long-lived pool of worker processes that each load the world model once
-(:class:`~sb3_worldmodel.evaluate.EpisodeRunner`), or of Ray actors (``backend``, docs/scaling.md). A run
+(:class:`~sb3_worldmodel.agents.episodes.EpisodeRunner`), or of Ray actors (``backend``, docs/scaling.md). A run
 is a function of its seed: the episode seeds of generation g come from (seed, g), CMA-ES samples from its own
 seeded generator (pickled with it), and the pickled state written after every generation lets a rerun continue
 the very same run, on either backend.
@@ -18,130 +17,31 @@ import pickle
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from sb3_worldmodel.agents import (
+from sb3_worldmodel.agents.configs import CMAESConfig
+from sb3_worldmodel.agents.controller import LinearController
+from sb3_worldmodel.agents.episodes import AgentSpec, make_runner
+from sb3_worldmodel.agents.folder import (
     AGENT_FILE,
-    MODEL_FILES,
     SEED_LIMIT,
     TRAIN_SEED_BASE,
-    CMAESConfig,
     check_resume,
     new_agent_info,
     read_agent_info,
     truncate_csv,
-    write_json,
 )
-from sb3_worldmodel.checkpoint import atomic_write
+from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.errors import UserError
-
-if TYPE_CHECKING:
-    from sb3_worldmodel.evaluate import BackendConfig
+from sb3_worldmodel.files import atomic_write, write_json
+from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
+from sb3_worldmodel.wrappers import load_world_model
 
 STATE_FILE = "es_state.pkl"
 BEST_CANDIDATE_FILE = "best_candidate.npz"
 STATE_VERSION = 1
-
-
-def squash_actions(raw: np.ndarray) -> np.ndarray:
-    """World Models' squashing: steering tanh in [-1, 1]; gas and brake (tanh + 1) / 2 in [0, 1]."""
-    action = np.tanh(raw)
-    action[..., 1:] = (action[..., 1:] + 1.0) / 2.0
-    return action
-
-
-class LinearController:
-    """
-    a = squash(W obs + b), with :func:`squash_actions`. Offers SB3's ``predict`` so ``evaluate_policy`` works on it.
-
-    :param weight: W, shape (action_dim, obs_size)
-    :param bias: b, shape (action_dim,)
-    """
-
-    def __init__(self, weight: np.ndarray, bias: np.ndarray) -> None:
-        weight, bias = np.asarray(weight, dtype=np.float64), np.asarray(bias, dtype=np.float64)
-        assert weight.ndim == 2 and bias.shape == (weight.shape[0],), (
-            f"LinearController: weight must be (action_dim, obs_size) and bias (action_dim,), "
-            f"got {weight.shape} and {bias.shape}"
-        )
-        self.weight, self.bias = weight, bias
-
-    @property
-    def obs_size(self) -> int:
-        return self.weight.shape[1]
-
-    @property
-    def action_dim(self) -> int:
-        return self.weight.shape[0]
-
-    @staticmethod
-    def n_params(obs_size: int = 288, action_dim: int = 3) -> int:
-        """Size of the parameter vector: action_dim x (obs_size + 1) (867 for 288 and 3)."""
-        return action_dim * (obs_size + 1)
-
-    @classmethod
-    def from_params(cls, params: np.ndarray, obs_size: int = 288, action_dim: int = 3) -> LinearController:
-        """From a flat vector: W row by row, then b."""
-        params = np.asarray(params, dtype=np.float64)
-        expected = cls.n_params(obs_size, action_dim)
-        assert params.shape == (expected,), (
-            f"LinearController.from_params: expected {expected} parameters for obs {obs_size} and "
-            f"{action_dim} actions, got shape {params.shape}"
-        )
-        split = action_dim * obs_size
-        return cls(params[:split].reshape(action_dim, obs_size), params[split:])
-
-    @property
-    def params(self) -> np.ndarray:
-        """The flat parameter vector (W row by row, then b)."""
-        return np.concatenate([self.weight.ravel(), self.bias])
-
-    def act(self, observation: np.ndarray) -> np.ndarray:
-        """Actions (float32) for one observation (obs_size,) or a batch (N, obs_size)."""
-        observation = np.asarray(observation, dtype=np.float64)
-        assert observation.shape[-1] == self.obs_size and observation.ndim in (1, 2), (
-            f"LinearController: expected observations of shape ({self.obs_size},) or (N, {self.obs_size}), "
-            f"got {observation.shape}; wrap the env with the agent's world model (agent.wrap_env)"
-        )
-        return squash_actions(observation @ self.weight.T + self.bias).astype(np.float32)
-
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, None]:
-        """SB3's ``model.predict``: (action, None). The controller is deterministic; the other arguments are unused."""
-        return self.act(observation), None
-
-    def save(self, path: str | os.PathLike) -> None:
-        """Write ``weight`` and ``bias`` to an .npz file, atomically."""
-
-        def write(tmp: str) -> None:
-            with open(tmp, "wb") as file:  # a file object: np.savez would append ".npz" to a name
-                np.savez(file, weight=self.weight, bias=self.bias)
-
-        atomic_write(path, write)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> LinearController:
-        """
-        :raises UserError: missing or unreadable file
-        """
-        path = Path(path)
-        if not path.is_file():
-            raise UserError(f"controller '{path}': no such file")
-        try:
-            with np.load(path) as data:
-                return cls(data["weight"], data["bias"])
-        except (OSError, ValueError, KeyError, AssertionError) as exc:
-            raise UserError(f"controller '{path}': not a controller file ({exc})") from None
-
-    def __repr__(self) -> str:
-        return f"LinearController(obs_size={self.obs_size}, action_dim={self.action_dim})"
 
 
 def generation_seeds(seed: int, generation: int, trials: int) -> list[int]:
@@ -174,7 +74,7 @@ def _resolve_workers(config: CMAESConfig, backend: BackendConfig | None = None) 
             raise UserError(f"--workers must be >= 1 with --backend {backend.name}, got {config.workers}")
         return config.workers  # None: one Ray actor per cluster CPU, resolved once connected
     if config.workers is None:
-        return max(1, min(os.cpu_count() or 1, config.popsize * config.trials))
+        return max(1, min(available_cpus(), config.popsize * config.trials))
     if config.workers < 0:
         raise UserError(f"--workers must be >= 0, got {config.workers}")
     return config.workers
@@ -228,9 +128,6 @@ def train_cmaes(
     """
     from tqdm.auto import tqdm
 
-    from sb3_worldmodel.evaluate import AgentSpec, make_runner
-    from sb3_worldmodel.wrappers import load_world_model
-
     config = config or CMAESConfig()
     out = Path(out_dir)
     if config.popsize < 2 or config.trials < 1 or config.generations < 1 or config.sigma0 <= 0:
@@ -272,7 +169,7 @@ def train_cmaes(
         config,
         seed,
         world_model,
-        extra_seeds={"train": "generation g: sb3_worldmodel.controller.generation_seeds(seed, g, trials)"},
+        extra_seeds={"train": "generation g: sb3_worldmodel.agents.cmaes.generation_seeds(seed, g, trials)"},
     )
     info["controller"] = {"obs_size": obs_size, "action_dim": action_dim, "n_params": n_params}
     if previous is not None:

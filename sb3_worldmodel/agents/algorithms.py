@@ -1,0 +1,212 @@
+"""
+The SB3 algorithms on [z, h] and pixels, one entry each: its config (the paper's settings as defaults, SB3's
+parameter names where they exist) and how the SB3 model is built from it. Adding an SB3 algorithm is one entry here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from stable_baselines3 import DDPG, PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from torch import nn
+
+from sb3_worldmodel.agents.configs import SB3AgentConfig
+from sb3_worldmodel.agents.pixels import PixelEncoderCNN
+from sb3_worldmodel.agents.policies import DecayingOUNoise, PaperDDPGPolicy, StepDecaySchedule, WorldModelExtractor
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.settings import NonNegative, Positive, Probability
+
+
+@dataclass
+class PPOConfig(SB3AgentConfig):
+    """PPO with the paper's settings (SB3 parameter names where they exist)."""
+
+    timesteps: Positive[int] = 250_000
+    """Total env steps (the paper trains PPO for 250 episodes of 1000 steps)."""
+    n_steps: Positive[int] = 20
+    """Steps per env between updates (the paper: an update every 20 time-steps)."""
+    batch_size: Positive[int] = 5
+    """Minibatch size (the paper: 5; SB3 needs > 1 and n_steps x n_envs a multiple of it)."""
+    n_epochs: Positive[int] = 4
+    """Epochs per update."""
+    gae_lambda: Probability = 0.95
+    """GAE lambda (not given in the paper; SB3's default)."""
+    ent_coef: NonNegative[float] = 0.005
+    """Entropy bonus weight (the paper: 0.005)."""
+    vf_coef: NonNegative[float] = 0.5
+    """Value loss weight (SB3's default)."""
+    max_grad_norm: Positive[float] = 0.5
+    """Gradient clipping (SB3's default)."""
+    clip_range: Positive[float] = 0.1
+    """Initial clip ratio (the paper: 0.1)."""
+    clip_range_min: NonNegative[float] = 0.01
+    """Floor of the clip ratio (the paper: 0.01)."""
+    clip_range_decay: Probability = 0.995
+    """Clip-ratio factor per update (the paper: 0.995)."""
+    vf_arch: list[Positive[int]] = field(default_factory=lambda: [1024, 1024])
+    """Critic hidden layers."""
+    share_features_extractor: bool = False
+    """One features layer for actor and critic (False: each has its own, like the paper's two networks)."""
+    log_std_init: float = 0.0
+    """Initial log sigma (SB3's sigma is a learnt parameter, not an output of the actor: see ppo.yaml)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.batch_size < 2:
+            raise UserError(f"config batch_size: PPO needs at least 2 (advantage normalisation), got {self.batch_size}")
+
+
+@dataclass
+class DDPGConfig(SB3AgentConfig):
+    """DDPG with the paper's settings (SB3 parameter names where they exist)."""
+
+    timesteps: Positive[int] = 500_000
+    """Total env steps (the paper trains DDPG for 500 episodes of 1000 steps)."""
+    buffer_size: Positive[int] = 100_000
+    """Replay buffer size (the paper: 100,000)."""
+    batch_size: Positive[int] = 32
+    """Minibatch per gradient step (the paper: 32)."""
+    learning_starts: NonNegative[int] = 1_000
+    """Random-action steps before learning starts (not in the paper)."""
+    tau: Probability = 0.005
+    """Target networks' soft-update rate (SB3's default; not in the paper)."""
+    train_freq: Positive[int] = 1
+    """Update every this many steps of every env."""
+    gradient_steps: int = -1
+    """Gradient steps per update; -1: one per transition collected (each of the paper's 16 agents updates)."""
+    qf_arch: list[Positive[int]] = field(default_factory=lambda: [1024, 1024])
+    """Critic hidden layers after [features, action embedding]."""
+    action_embed_dim: Positive[int] = 512
+    """The critic's action layer (the paper: 512)."""
+    stochastic_actor: bool = True
+    """Act with mu + eps sigma (the paper); False: the stock DDPG actor mu."""
+    noise_scale: NonNegative[float] = 1.0
+    """Initial scale of the Brownian (Ornstein-Uhlenbeck) exploration noise (the paper: 1.0)."""
+    noise_scale_min: NonNegative[float] = 0.1
+    """Floor of the noise scale (the paper: 0.1)."""
+    noise_decay: Probability = 0.99
+    """Noise-scale factor per episode (the paper: 0.99)."""
+    noise_sigma: NonNegative[float] = 0.2
+    """OU sigma at scale 1 (not in the paper; the DDPG paper's 0.2)."""
+    noise_theta: NonNegative[float] = 0.15
+    """OU mean reversion (the DDPG paper's 0.15)."""
+    noise_dt: Positive[float] = 1.0
+    """OU time step (1: one env step)."""
+    save_replay_buffer: bool = False
+    """Save the replay buffer with each checkpoint so a resumed run keeps it (large: ~230 MB world model)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.gradient_steps == 0 or self.gradient_steps < -1:
+            raise UserError(f"gradient_steps must be >= 1, or -1 (one per transition), got {self.gradient_steps}")
+
+
+def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool) -> dict[str, Any]:
+    return {
+        "activation_fn": nn.ReLU,  # the paper's hidden layers are ReLU (SB3's PPO default is tanh)
+        "features_extractor_class": PixelEncoderCNN if pixels else WorldModelExtractor,
+        "features_extractor_kwargs": {"features_dim": config.features_dim},
+    }
+
+
+def clip_schedule(config: PPOConfig, n_envs: int) -> StepDecaySchedule:
+    """The paper's clip range 0.1 -> 0.01, x0.995 per update, as an SB3 schedule."""
+    return StepDecaySchedule(
+        config.clip_range, config.clip_range_min, config.clip_range_decay, config.timesteps, config.n_steps * n_envs
+    )
+
+
+def ppo_kwargs(config: PPOConfig, env: Any, pixels: bool) -> dict[str, Any]:
+    """PPO's constructor arguments with the paper's networks and hyperparameters."""
+    rollout = config.n_steps * config.n_envs
+    if rollout % config.batch_size:
+        raise UserError(f"ppo config: n_steps x n_envs = {rollout} is not a multiple of batch_size {config.batch_size}")
+    policy_kwargs = _shared_policy_kwargs(config, pixels)
+    policy_kwargs.update(
+        net_arch={"pi": list(config.pi_arch), "vf": list(config.vf_arch)},
+        share_features_extractor=config.share_features_extractor,
+        log_std_init=config.log_std_init,
+    )
+    return {
+        "policy": "CnnPolicy" if pixels else "MlpPolicy",
+        "learning_rate": config.learning_rate,
+        "n_steps": config.n_steps,
+        "batch_size": config.batch_size,
+        "n_epochs": config.n_epochs,
+        "gamma": config.gamma,
+        "gae_lambda": config.gae_lambda,
+        "clip_range": clip_schedule(config, config.n_envs),
+        "ent_coef": config.ent_coef,
+        "vf_coef": config.vf_coef,
+        "max_grad_norm": config.max_grad_norm,
+        "policy_kwargs": policy_kwargs,
+    }
+
+
+def ppo_resumed(model: Any, config: PPOConfig) -> None:
+    # The decay schedule maps SB3's progress onto updates through the total timesteps of this run.
+    model.clip_range = clip_schedule(config, model.n_envs)
+
+
+def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
+    """DDPG's constructor arguments with the paper's networks, noise and hyperparameters."""
+    action_dim = int(np.prod(env.action_space.shape))
+    noise = DecayingOUNoise(
+        np.zeros(action_dim),
+        np.full(action_dim, config.noise_sigma),
+        theta=config.noise_theta,
+        dt=config.noise_dt,
+        scale=config.noise_scale,
+        decay=config.noise_decay,
+        min_scale=config.noise_scale_min,
+    )
+    policy_kwargs = _shared_policy_kwargs(config, pixels)
+    policy_kwargs.update(
+        net_arch={"pi": list(config.pi_arch), "qf": list(config.qf_arch)},
+        action_embed_dim=config.action_embed_dim,
+        stochastic_actor=config.stochastic_actor,
+    )
+    return {
+        "policy": PaperDDPGPolicy,
+        "learning_rate": config.learning_rate,
+        "buffer_size": config.buffer_size,
+        "learning_starts": config.learning_starts,
+        "batch_size": config.batch_size,
+        "tau": config.tau,
+        "gamma": config.gamma,
+        "train_freq": config.train_freq,
+        "gradient_steps": config.gradient_steps,
+        "action_noise": noise,
+        "policy_kwargs": policy_kwargs,
+    }
+
+
+@dataclass(frozen=True)
+class SB3Algorithm:
+    """An SB3 algorithm as ``sb3-wm train`` runs it."""
+
+    name: str
+    """Command-line name: ``sb3-wm train NAME``."""
+    title: str
+    """Name in tables and figures."""
+    sb3_class: type[BaseAlgorithm]
+    """The SB3 (or sb3-contrib) class."""
+    config_class: type[SB3AgentConfig]
+    """Its settings."""
+    make_kwargs: Callable[[Any, Any, bool], dict[str, Any]]
+    """(config, training VecEnv, pixels) -> the constructor's arguments, ``policy`` included."""
+    resumed: Callable[[Any, Any], None] | None = None
+    """Called on a model loaded to resume training, with the run's config."""
+
+
+SB3_ALGORITHMS: dict[str, SB3Algorithm] = {
+    algo.name: algo
+    for algo in (
+        SB3Algorithm("ppo", "PPO", PPO, PPOConfig, ppo_kwargs, ppo_resumed),
+        SB3Algorithm("ddpg", "DDPG", DDPG, DDPGConfig, ddpg_kwargs),
+    )
+}

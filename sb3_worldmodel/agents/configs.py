@@ -1,0 +1,82 @@
+"""
+The settings every algorithm shares, as dataclasses whose defaults are the paper's (``train/agents/*.yaml``
+document them and override them through :func:`sb3_worldmodel.agents.registry.load_config`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
+
+
+@dataclass
+class AgentConfig:
+    """Settings every algorithm shares."""
+
+    eval_every: Positive[int] = 20_000
+    """Model selection every this many timesteps (CMA-ES: generations)."""
+    eval_episodes: Positive[int] = 10
+    """Episodes of each model-selection evaluation (fixed seeds 900_000, ...; the paper: 10 test rollouts)."""
+    max_episode_steps: Positive[int] | None = None
+    """Cut training and selection episodes after this many steps (None: CarRacing's 1000). For tests."""
+    fast_env: bool = True
+    """Run the fast pixel-identical CarRacing-v3 (False: gymnasium's own, `--stock-env`)."""
+
+    def __post_init__(self) -> None:
+        validate(self, f"{type(self).__name__}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class SB3AgentConfig(AgentConfig):
+    """Settings PPO and DDPG share."""
+
+    timesteps: Positive[int] = 250_000
+    """Total env steps over all envs."""
+    n_envs: Positive[int] = 16
+    """Parallel envs (the paper: 16 agents in 16 environments)."""
+    vec_env: str = "subproc"
+    """VecEnv class of the raw-frame envs: "subproc" (one process each) or "dummy" (in-process)."""
+    eval_workers: NonNegative[int] = 0
+    """Worker processes of the model-selection evaluations (0: in the training process)."""
+    learning_rate: Positive[float] = 1e-4
+    """Adam learning rate of actor and critic (the paper: 0.0001)."""
+    gamma: Probability = 0.99
+    """Discount (not given in the paper; SB3's default)."""
+    features_dim: Positive[int] = 512
+    """Output of the features extractor: Linear(288 -> 512) or the CNN -> 512, then ReLU."""
+    pi_arch: list[Positive[int]] = field(default_factory=lambda: [256, 256])
+    """Actor hidden layers."""
+    image_size: Positive[int] = 64
+    """Pixel baselines: side of the grayscale frames."""
+    frame_stack: Positive[int] = 2
+    """Pixel baselines: stacked frames."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.vec_env not in ("subproc", "dummy"):
+            raise UserError(f"config vec_env: {self.vec_env!r} is not one of 'subproc', 'dummy'")
+
+
+@dataclass
+class CMAESConfig(AgentConfig):
+    """CMA-ES on the linear controller a = W [z, h] + b."""
+
+    eval_every: Positive[int] = 10
+    """Model selection every this many generations."""
+    generations: Positive[int] = 250
+    """Generations to run (the paper's Fig. 4: 250)."""
+    popsize: Positive[int] = 16
+    """Candidates per generation (the paper: 16; Ha & Schmidhuber: 64)."""
+    trials: Positive[int] = 1
+    """Episodes per candidate; fitness = their mean return (Ha & Schmidhuber: 16)."""
+    sigma0: Positive[float] = 0.1
+    """Initial CMA-ES step size."""
+    workers: NonNegative[int] | None = None
+    """Worker processes evaluating candidates (None: one per CPU core, at most popsize x trials; 0: in-process)."""

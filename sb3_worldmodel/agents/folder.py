@@ -1,0 +1,304 @@
+"""
+The agent folder that ``sb3-wm train`` writes, and :func:`load_agent`, which rebuilds the agent from it::
+
+    agent.json          algorithm, observation mode, world model (path, sha256), config, seeds, versions, env id
+    model.zip           last SB3 model (PPO/DDPG)          | controller.npz  last CMA-ES distribution mean
+    best_model.zip      model-selection winner (PPO/DDPG)  | best_model.npz  model-selection winner (CMA-ES)
+    episodes.csv        every training episode's return (PPO/DDPG)
+    generations.csv     best, mean, worst return and sigma per generation (CMA-ES)
+    selection.csv       model-selection evaluations (fixed seeds)
+    best_candidate.npz  best single candidate of any generation, on its generation's tracks (CMA-ES)
+    es_state.pkl        pickled CMA-ES state, for resuming (CMA-ES)
+    replay_buffer.pkl   with save_replay_buffer: the replay buffer of the last checkpoint (DDPG)
+    tb/                 TensorBoard logs
+    eval.json           written by ``sb3-wm evaluate``
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from sb3_worldmodel._version import __version__
+from sb3_worldmodel.agents.configs import AgentConfig
+from sb3_worldmodel.agents.pixels import wrap_pixels
+from sb3_worldmodel.agents.registry import ALGOS, MODEL_FILES, load_policy
+from sb3_worldmodel.envs.factory import env_id, make_raw_env
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.files import atomic_write, file_sha256
+from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
+
+OBS_WORLD_MODEL = "world_model"
+OBS_PIXELS = "pixels"
+AGENT_FILE = "agent.json"
+AGENT_FORMAT = "sb3-worldmodel-agent"
+AGENT_FORMAT_VERSION = 1
+
+# Episode seed ranges, kept disjoint so that no evaluation track was ever seen in training or selection:
+#   [0, 900_000)             data collection (`sb3-wm collect --seed S` uses S, S+1, ...)
+#   [900_000, 1_000_000)     model selection during training (the same eval_episodes seeds at every check)
+#   [1_000_000, 2_000_000)   final evaluation (`sb3-wm evaluate`: S .. S+N-1, S = 1_000_000 by default)
+#   [2_000_000, 2**31)       training episodes (SB3 env seeds; CMA-ES generation seeds)
+SELECTION_SEED = 900_000
+EVAL_SEED = 1_000_000
+TRAIN_SEED_BASE = 2_000_000
+SEED_LIMIT = 2**31
+
+
+class WorldModelChangedWarning(UserWarning):
+    """The world-model file differs from the one the agent was trained with."""
+
+
+def read_agent_info(agent_dir: str | os.PathLike) -> dict[str, Any]:
+    """
+    The ``agent.json`` of an agent folder.
+
+    :raises UserError: no such folder, no or unreadable agent.json, an unknown format
+    """
+    agent_dir = Path(agent_dir)
+    label = f"agent folder '{agent_dir}'"
+    if not agent_dir.is_dir():
+        raise UserError(f"{label}: no such folder")
+    path = agent_dir / AGENT_FILE
+    if not path.is_file():
+        raise UserError(f"{label}: no {AGENT_FILE} (not an agent folder written by `sb3-wm train`)")
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{label}: {AGENT_FILE} is unreadable ({exc})") from None
+    if not isinstance(info, dict) or info.get("format") != AGENT_FORMAT:
+        raise UserError(f"{label}: {AGENT_FILE} is not an sb3-worldmodel agent description")
+    if info.get("format_version", 0) > AGENT_FORMAT_VERSION:
+        raise UserError(f"{label}: {AGENT_FILE} is of a newer format than this sb3-worldmodel reads; upgrade it")
+    if info.get("algo") not in ALGOS or info.get("obs") not in (OBS_WORLD_MODEL, OBS_PIXELS):
+        raise UserError(f"{label}: {AGENT_FILE} names an unknown algorithm or observation mode")
+    return info
+
+
+def new_agent_info(
+    algo: str,
+    agent_dir: Path,
+    config: AgentConfig,
+    seed: int,
+    world_model: str | os.PathLike | None,
+    extra_seeds: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The ``agent.json`` content of a new training run."""
+    import stable_baselines3
+
+    info: dict[str, Any] = {
+        "format": AGENT_FORMAT,
+        "format_version": AGENT_FORMAT_VERSION,
+        "algo": algo,
+        "obs": OBS_PIXELS if world_model is None else OBS_WORLD_MODEL,
+        "world_model": None,
+        "pixels": None,
+        "env_id": env_id(config.fast_env),
+        "fast_env": config.fast_env,
+        "config": config.to_dict(),
+        "seed": seed,
+        "seeds": {
+            "selection": list(range(SELECTION_SEED, SELECTION_SEED + config.eval_episodes)),
+            **(extra_seeds or {}),
+        },
+        "files": dict(MODEL_FILES[algo]),
+        "status": "running",
+        "progress": {},
+        "versions": {
+            "sb3_worldmodel": __version__,
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "gymnasium": gym.__version__,
+            "python": sys.version.split()[0],
+        },
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    if world_model is not None:
+        wm_path = Path(world_model).resolve()
+        info["world_model"] = {
+            "path": str(wm_path),
+            "relpath": os.path.relpath(wm_path, agent_dir.resolve()),
+            "sha256": file_sha256(wm_path),
+        }
+    else:
+        info["pixels"] = {
+            "image_size": getattr(config, "image_size", 64),
+            "frame_stack": getattr(config, "frame_stack", 2),
+            "interpolation": "area",
+        }
+    return info
+
+
+def resolve_world_model(info: dict[str, Any], agent_dir: Path, check_hash: bool = True) -> Path:
+    """
+    The world-model file an agent was trained with: its path relative to the agent folder if that exists
+    (the run folder was moved), else the recorded absolute path.
+
+    :param check_hash: warn (:class:`WorldModelChangedWarning`) when the file no longer matches the record
+    :raises UserError: the file is gone
+    """
+    record = info["world_model"]
+    candidates = [agent_dir / record["relpath"]] if record.get("relpath") else []
+    candidates.append(Path(record["path"]))
+    path = next((p.resolve() for p in candidates if p.is_file()), None)
+    if path is None:
+        raise UserError(f"agent folder '{agent_dir}': its world model '{record['path']}' is missing")
+    if check_hash and record.get("sha256"):
+        sha = file_sha256(path)
+        if sha != record["sha256"]:
+            warnings.warn(
+                f"world model '{path}' changed since agent '{agent_dir}' was trained "
+                f"(sha256 {sha[:12]}... != recorded {record['sha256'][:12]}...); results may differ",
+                WorldModelChangedWarning,
+                stacklevel=2,
+            )
+    return path
+
+
+class Agent:
+    """
+    A trained agent: its policy and the observation wrappers it was trained with.
+
+    :param info: the ``agent.json`` content
+    :param policy: an SB3 model or a :class:`~sb3_worldmodel.agents.controller.LinearController`
+    :param world_model: the loaded world model (world-model agents)
+    :param agent_dir: the folder it was loaded from (None: built in memory)
+    :param which: "best" or "last", the model file it was loaded from
+    """
+
+    def __init__(
+        self,
+        info: dict[str, Any],
+        policy: Any,
+        world_model: Any = None,
+        agent_dir: Path | None = None,
+        which: str | None = None,
+    ) -> None:
+        self.info = info
+        self.policy = policy
+        self.world_model = world_model
+        self.agent_dir = agent_dir
+        self.which = which
+
+    @property
+    def algo(self) -> str:
+        return self.info["algo"]
+
+    @property
+    def obs_mode(self) -> str:
+        """ "world_model" or "pixels"."""
+        return self.info["obs"]
+
+    def make_env(self, render_mode: str | None = None, max_episode_steps: int | None = None) -> gym.Env:
+        """A fresh wrapped env of the kind the agent was trained on."""
+        raw = make_raw_env(self.info.get("fast_env", True), render_mode, max_episode_steps)
+        return self.wrap_env(raw)
+
+    def wrap_env(self, env: gym.Env) -> gym.Env:
+        """Apply the observation wrappers the agent was trained with to a raw CarRacing env."""
+        if self.obs_mode == OBS_WORLD_MODEL:
+            return WorldModelObsWrapper(env, self.world_model)
+        pixels = self.info["pixels"]
+        return wrap_pixels(env, pixels["image_size"], pixels["frame_stack"], pixels["interpolation"])
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Action(s) for one observation or a batch, like SB3's ``model.predict``: returns (action, state)."""
+        return self.policy.predict(observation, state=state, episode_start=episode_start, deterministic=deterministic)
+
+    def __repr__(self) -> str:
+        where = f" from '{self.agent_dir}' ({self.which})" if self.agent_dir else ""
+        return f"Agent({self.algo}, {self.obs_mode}{where})"
+
+
+def load_agent(
+    agent_dir: str | os.PathLike, which: str = "best", device: str = "cpu", check_hash: bool = True
+) -> Agent:
+    """
+    Rebuild a trained agent from its folder.
+
+    :param agent_dir: a folder written by ``sb3-wm train``
+    :param which: "best" (the model-selection winner) or "last" (the end of training)
+    :param device: torch device of the policy and world model
+    :param check_hash: warn when the world model no longer matches the agent's record
+    :raises UserError: missing folder, agent.json, model file or world model
+    """
+    if which not in ("best", "last"):
+        raise UserError(f"which: expected 'best' or 'last', got {which!r}")
+    agent_dir = Path(agent_dir)
+    info = read_agent_info(agent_dir)
+    model_path = agent_dir / MODEL_FILES[info["algo"]][which]
+    if not model_path.is_file():
+        hint = " (no model selection ran yet; use which='last')" if which == "best" else " (training never saved)"
+        raise UserError(f"agent folder '{agent_dir}': {model_path.name} is missing{hint}")
+    world_model = None
+    if info["obs"] == OBS_WORLD_MODEL:
+        world_model = load_world_model(resolve_world_model(info, agent_dir, check_hash), device)
+    return Agent(info, load_policy(info["algo"], model_path, device), world_model, agent_dir, which)
+
+
+def check_resume(out_dir: Path, algo: str, world_model: str | os.PathLike | None) -> dict[str, Any] | None:
+    """
+    The agent.json of a run to resume in ``out_dir``, or None for a new run.
+
+    :raises UserError: the folder holds another kind of agent
+    """
+    if not (out_dir / AGENT_FILE).is_file():
+        if out_dir.is_dir() and any(out_dir.iterdir()):
+            raise UserError(f"--out '{out_dir}': folder is not empty and holds no {AGENT_FILE}; choose another --out")
+        return None
+    info = read_agent_info(out_dir)
+    obs = OBS_PIXELS if world_model is None else OBS_WORLD_MODEL
+    if info["algo"] != algo or info["obs"] != obs:
+        raise UserError(
+            f"--out '{out_dir}': holds a {info['algo']} agent on {info['obs']}, not {algo} on {obs}; "
+            "choose another --out"
+        )
+    if world_model is not None and info["world_model"]["sha256"] != file_sha256(world_model):
+        raise UserError(
+            f"--out '{out_dir}': was trained with another world model ({info['world_model']['path']}); "
+            "choose another --out"
+        )
+    return info
+
+
+def train_env_seed(seed: int, num_timesteps: int = 0) -> int:
+    """First env seed of a (resumed) SB3 run: in the training range, distinct per run seed and resume point."""
+    return TRAIN_SEED_BASE + (1_000_003 * seed + num_timesteps) % (SEED_LIMIT - TRAIN_SEED_BASE - 10_000)
+
+
+def truncate_csv(path: Path, column: str, last: int) -> None:
+    """
+    Drop the rows whose ``column`` is past ``last``: rows logged after the checkpoint a run resumes from
+    (written just before an interruption), so the resumed run appends cleanly.
+    """
+    if not path.is_file():
+        return
+    with open(path, newline="") as file:
+        rows = list(csv.reader(file))
+    if not rows or column not in rows[0]:
+        return
+    index = rows[0].index(column)
+    kept = [rows[0]] + [row for row in rows[1:] if row and float(row[index]) <= last]
+    if len(kept) != len(rows):
+
+        def write(tmp: str) -> None:
+            with open(tmp, "w", newline="") as file:
+                csv.writer(file).writerows(kept)
+
+        atomic_write(path, write)

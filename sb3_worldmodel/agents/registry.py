@@ -1,0 +1,80 @@
+"""
+The algorithms ``sb3-wm train`` knows, by name: each one's settings, model files and how a model file loads.
+CMA-ES is ours (:mod:`.controller`, :mod:`.cmaes`); the SB3 algorithms come from :mod:`.algorithms`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
+from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
+from sb3_worldmodel.agents.controller import LinearController
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.settings import load_settings
+
+ALGOS: tuple[str, ...] = ("cmaes", *SB3_ALGORITHMS)
+"""Every algorithm name, CMA-ES first."""
+TITLES: dict[str, str] = {"cmaes": "CMA-ES", **{name: algo.title for name, algo in SB3_ALGORITHMS.items()}}
+"""Names in tables and figures."""
+CONFIG_CLASSES: dict[str, type[AgentConfig]] = {
+    "cmaes": CMAESConfig,
+    **{name: algo.config_class for name, algo in SB3_ALGORITHMS.items()},
+}
+MODEL_FILES: dict[str, dict[str, str]] = {
+    "cmaes": {"last": "controller.npz", "best": "best_model.npz"},
+    **{name: {"last": "model.zip", "best": "best_model.zip"} for name in SB3_ALGORITHMS},
+}
+"""The model files of an agent folder: "last" (the end of training) and "best" (the model-selection winner)."""
+
+
+def check_algo(algo: str) -> None:
+    """:raises UserError: ``algo`` is not a known algorithm"""
+    if algo not in CONFIG_CLASSES:
+        raise UserError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
+
+
+def load_config(
+    algo: str,
+    config: str | os.PathLike | dict[str, Any] | AgentConfig | None = None,
+    where: str | None = None,
+    **overrides: Any,
+) -> AgentConfig:
+    """
+    The algorithm's config: the paper's defaults, then a YAML file (or dict), then ``overrides``.
+
+    :param algo: an algorithm of :data:`ALGOS`
+    :param config: YAML file (flat mapping of field names; an optional ``algo`` key must match), a dict,
+        or a config object
+    :param where: how errors name a dict or object source (files are named by their path)
+    :param overrides: field values that win over the file (None values are ignored)
+    :raises UserError: unknown algorithm, unreadable file, unknown field or a value of the wrong type or range
+    """
+    check_algo(algo)
+    cls = CONFIG_CLASSES[algo]
+    where = where or f"{algo} config"
+    if isinstance(config, AgentConfig) and not isinstance(config, cls):
+        raise UserError(f"{where}: got a {type(config).__name__}, expected a {cls.__name__}")
+    if isinstance(config, (str, os.PathLike)):
+        from sb3_worldmodel.files import read_yaml
+
+        config, where = read_yaml(config), f"config '{config}'"
+    if isinstance(config, dict):
+        config = dict(config)
+        file_algo = config.pop("algo", algo)
+        if file_algo != algo:
+            raise UserError(f"{where}: is a config for {file_algo!r}, not {algo!r}")
+    return load_settings(cls, config, where, algo, **overrides)
+
+
+def load_policy(algo: str, path: Path, device: str = "cpu") -> Any:
+    """The SB3 model or linear controller in one model file."""
+    check_algo(algo)
+    if algo == "cmaes":
+        return LinearController.load(path)
+    try:
+        return SB3_ALGORITHMS[algo].sb3_class.load(path, device=device)
+    except Exception as exc:  # SB3 raises many kinds on a damaged zip
+        raise UserError(f"model '{path}': not a loadable SB3 {algo.upper()} model ({exc})") from None

@@ -1,0 +1,282 @@
+"""
+Training the SB3 algorithms (``sb3-wm train ppo|ddpg``) on [z, h] or pixels: the training VecEnv, the model with
+the paper's networks, and the callbacks (per-episode CSV, model selection on fixed seeds, checkpoints to resume).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
+from sb3_worldmodel.agents.configs import SB3AgentConfig
+from sb3_worldmodel.agents.episodes import AgentSpec, make_runner
+from sb3_worldmodel.agents.folder import (
+    AGENT_FILE,
+    OBS_WORLD_MODEL,
+    Agent,
+    check_resume,
+    new_agent_info,
+    read_agent_info,
+    resolve_world_model,
+    train_env_seed,
+    truncate_csv,
+)
+from sb3_worldmodel.agents.pixels import wrap_pixels
+from sb3_worldmodel.agents.registry import MODEL_FILES
+from sb3_worldmodel.envs.factory import make_raw_env
+from sb3_worldmodel.files import atomic_write, write_json
+from sb3_worldmodel.wrappers import VecWorldModel, load_world_model
+
+REPLAY_BUFFER_FILE = "replay_buffer.pkl"
+
+
+def make_training_env(
+    config: SB3AgentConfig, world_model: str | os.PathLike | None, seed: int, device: torch.device | str = "cpu"
+):
+    """The SB3 training VecEnv: raw frames (Monitor-wrapped, so infos carry episode returns) -> [z, h] or pixels."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    vec_env_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
+    env_kwargs = {"fast": config.fast_env, "max_episode_steps": config.max_episode_steps}
+    if world_model is None:
+        return make_vec_env(
+            make_raw_env,
+            config.n_envs,
+            seed=seed,
+            env_kwargs=env_kwargs,
+            vec_env_cls=vec_env_cls,
+            wrapper_class=wrap_pixels,
+            wrapper_kwargs={"image_size": config.image_size, "frame_stack": config.frame_stack},
+        )
+    venv = make_vec_env(make_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
+    return VecWorldModel(venv, world_model, device=device)
+
+
+def build_model(algo: str, config: SB3AgentConfig, env, pixels: bool, seed: int, device, tensorboard_log: str):
+    """A new SB3 model of ``algo`` with the paper's networks and hyperparameters (:mod:`.algorithms`)."""
+    entry = SB3_ALGORITHMS[algo]
+    kwargs = entry.make_kwargs(config, env, pixels)
+    policy = kwargs.pop("policy")
+    return entry.sb3_class(policy, env, tensorboard_log=tensorboard_log, seed=seed, device=device, **kwargs)
+
+
+def train_sb3(
+    algo: str,
+    out_dir: Path,
+    world_model: str | os.PathLike | None,
+    config: SB3AgentConfig,
+    seed: int,
+    device: str,
+    progress_bar: bool,
+) -> Path:
+    from stable_baselines3.common.utils import get_device
+
+    pixels = world_model is None
+    torch_device = get_device(device)
+    previous = check_resume(out_dir, algo, world_model)
+    model_path = out_dir / MODEL_FILES[algo]["last"]
+    progress = (previous or {}).get("progress", {})
+    done_steps = int(progress.get("timesteps", 0)) if previous and model_path.is_file() else 0
+    if previous and previous.get("status") == "done" and done_steps >= config.timesteps:
+        print(f"{out_dir}: already trained for {done_steps} timesteps; nothing to do")
+        return out_dir
+    info = new_agent_info(algo, out_dir, config, seed, world_model)
+    if previous:
+        info["created"] = previous.get("created", info["created"])
+        info["progress"] = progress
+    info["seeds"]["train_env"] = train_env_seed(seed, done_steps)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / AGENT_FILE, info)
+    for name in ("episodes.csv", "selection.csv"):
+        truncate_csv(out_dir / name, "timesteps", done_steps)
+
+    env = make_training_env(config, world_model, info["seeds"]["train_env"], torch_device)
+    try:
+        if done_steps:
+            entry = SB3_ALGORITHMS[algo]
+            model = entry.sb3_class.load(model_path, env=env, device=torch_device)
+            replay = out_dir / REPLAY_BUFFER_FILE
+            if replay.is_file() and hasattr(model, "load_replay_buffer"):
+                model.load_replay_buffer(replay)
+            if entry.resumed is not None:
+                entry.resumed(model, config)
+        else:
+            model = build_model(algo, config, env, pixels, seed, torch_device, str(out_dir / "tb"))
+        callbacks = [
+            EpisodeCSVCallback(out_dir / "episodes.csv"),
+            ModelSelectionCallback(out_dir, info, config, best_score=progress.get("best_score")),
+        ]
+        model.learn(
+            max(0, config.timesteps - model.num_timesteps),
+            callback=callbacks,
+            progress_bar=progress_bar,
+            reset_num_timesteps=not done_steps,
+            tb_log_name=algo.upper(),
+        )
+    finally:
+        env.close()
+    model.save(model_path)
+    info = read_agent_info(out_dir)
+    info["status"] = "done"
+    info["progress"]["timesteps"] = int(model.num_timesteps)
+    # env steps this agent cost: training plus the model-selection episodes
+    info["env_frames"] = int(model.num_timesteps) + int(info["progress"].get("eval_frames", 0))
+    write_json(out_dir / AGENT_FILE, info)
+    return out_dir
+
+
+def _csv_appender(path: Path, header: list[str]) -> tuple[Any, Any]:
+    new = not path.is_file() or path.stat().st_size == 0
+    file = open(path, "a", newline="")  # noqa: SIM115 (kept open for the run)
+    writer = csv.writer(file)
+    if new:
+        writer.writerow(header)
+        file.flush()
+    return file, writer
+
+
+class EpisodeCSVCallback(BaseCallback):
+    """
+    Append every training episode's return to a CSV (the paper's Fig. 5), reading the ``infos[i]["episode"]``
+    that SB3's Monitor adds: columns timesteps, env, return, length, seconds (since the run started).
+
+    :param path: CSV file (appended to on resume)
+    """
+
+    HEADER = ["timesteps", "env", "return", "length", "seconds"]
+
+    def __init__(self, path: str | os.PathLike, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.path = Path(path)
+        self._file = None
+        self._writer = None
+
+    def _on_training_start(self) -> None:
+        self._file, self._writer = _csv_appender(self.path, self.HEADER)
+
+    def _on_step(self) -> bool:
+        rows = [
+            [self.num_timesteps, i, info["episode"]["r"], info["episode"]["l"], info["episode"]["t"]]
+            for i, info in enumerate(self.locals["infos"])
+            if "episode" in info
+        ]
+        if rows:
+            self._writer.writerows(rows)
+            self._file.flush()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+class ModelSelectionCallback(BaseCallback):
+    """
+    The paper's model selection: every ``eval_every`` timesteps (and at the end) score the current policy on the
+    fixed selection seeds with an :class:`~sb3_worldmodel.agents.episodes.EpisodeRunner`, keep the best as
+    ``best_model.zip``. Each check also saves ``model.zip`` (the checkpoint a rerun resumes from) and the
+    progress in agent.json.
+
+    :param agent_dir: the agent folder
+    :param info: its agent.json content
+    :param config: the run's config (eval_every, eval_episodes, eval_workers, max_episode_steps)
+    :param best_score: best selection score of the run so far (resume)
+    """
+
+    def __init__(
+        self,
+        agent_dir: Path,
+        info: dict[str, Any],
+        config: SB3AgentConfig,
+        best_score: float | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        self.agent_dir = agent_dir
+        self.info = info
+        self.config = config
+        self.seeds = list(info["seeds"]["selection"])
+        self.best_score = -math.inf if best_score is None else float(best_score)
+        self.eval_frames = int(info.get("progress", {}).get("eval_frames", 0))
+        self._next_eval = 0
+        self._last_eval = -1
+        self._agent: Agent | None = None
+        self._file = None
+        self._writer = None
+
+    def _on_training_start(self) -> None:
+        self._next_eval = (self.num_timesteps // self.config.eval_every + 1) * self.config.eval_every
+        self._last_eval = self.num_timesteps
+        self._file, self._writer = _csv_appender(
+            self.agent_dir / "selection.csv", ["timesteps", "mean", "std", "min", "max", "best"]
+        )
+        if self.config.eval_workers == 0:
+            world_model = None
+            if self.info["obs"] == OBS_WORLD_MODEL:
+                world_model = load_world_model(resolve_world_model(self.info, self.agent_dir, False), "cpu")
+            self._agent = Agent(self.info, self.model, world_model, self.agent_dir, "current")
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next_eval:
+            self._select()
+            while self._next_eval <= self.num_timesteps:
+                self._next_eval += self.config.eval_every
+        return True
+
+    def _on_training_end(self) -> None:
+        if (
+            self.num_timesteps != self._last_eval
+            or not (self.agent_dir / MODEL_FILES[self.info["algo"]]["best"]).is_file()
+        ):
+            self._select()
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def _select(self) -> None:
+        files = MODEL_FILES[self.info["algo"]]
+        last = self.agent_dir / files["last"]
+        self.model.save(last)
+        if getattr(self.config, "save_replay_buffer", False):
+            self.model.save_replay_buffer(self.agent_dir / REPLAY_BUFFER_FILE)
+        steps = self.config.max_episode_steps
+        if self._agent is not None:
+            source: Agent | AgentSpec = self._agent
+        else:
+            source = AgentSpec(str(self.agent_dir), "last", max_episode_steps=steps)
+        with make_runner(source, self.config.eval_workers, steps) as runner:
+            returns, lengths = runner.run(self.seeds)
+        self.eval_frames += int(lengths.sum())
+        mean = float(returns.mean())
+        improved = mean > self.best_score
+        if improved:
+            self.best_score = mean
+            best = self.agent_dir / files["best"]
+            atomic_write(best, lambda tmp: shutil.copyfile(last, tmp))
+        self._last_eval = self.num_timesteps
+        row = [self.num_timesteps, mean, float(returns.std()), float(returns.min()), float(returns.max())]
+        self._writer.writerow([*row, self.best_score])
+        self._file.flush()
+        self.logger.record("eval/mean_return", mean)
+        self.logger.record("eval/best_return", self.best_score)
+        progress = {
+            "timesteps": int(self.num_timesteps),
+            "best_score": self.best_score,
+            "eval_frames": self.eval_frames,
+        }
+        if improved:
+            progress["best_timesteps"] = int(self.num_timesteps)
+        info = read_agent_info(self.agent_dir)
+        info.setdefault("progress", {}).update(progress)
+        write_json(self.agent_dir / AGENT_FILE, info)
+        self.info["progress"] = info["progress"]

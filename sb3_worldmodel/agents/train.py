@@ -1,0 +1,58 @@
+"""``sb3-wm train``: one entry point for every algorithm of the registry, into a resumable agent folder."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from sb3_worldmodel.agents.cmaes import train_cmaes
+from sb3_worldmodel.agents.configs import AgentConfig
+from sb3_worldmodel.agents.registry import check_algo, load_config
+from sb3_worldmodel.agents.sb3 import train_sb3
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.parallel.backend import BackendConfig
+
+
+def train_agent(
+    algo: str,
+    out_dir: str | os.PathLike,
+    world_model: str | os.PathLike | None = None,
+    pixels: bool = False,
+    config: str | os.PathLike | dict[str, Any] | AgentConfig | None = None,
+    seed: int = 0,
+    device: str = "auto",
+    progress_bar: bool = True,
+    backend: BackendConfig | None = None,
+    **overrides: Any,
+) -> Path:
+    """
+    Train an agent into ``out_dir`` (``sb3-wm train``); rerunning on the same folder resumes it.
+
+    :param algo: an algorithm of :data:`~sb3_worldmodel.agents.registry.ALGOS`
+    :param out_dir: the agent folder
+    :param world_model: world-model checkpoint (observations [z, h]); exclusive with ``pixels``
+    :param pixels: the pixel baseline (2 stacked 64x64 grayscale frames); PPO and DDPG only
+    :param config: YAML file, dict or config object over the paper's defaults
+    :param seed: run seed (model initialisation, training episodes)
+    :param device: torch device of the networks and world model ("auto": CUDA when available)
+    :param progress_bar: show a progress display
+    :param backend: cmaes: where candidates are scored (None: local worker processes; see docs/scaling.md)
+    :param overrides: config fields that win over ``config`` (None values ignored)
+    :return: the agent folder
+    """
+    check_algo(algo)
+    if (world_model is None) == (not pixels):
+        raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
+    if algo == "cmaes" and pixels:
+        raise UserError("cmaes needs --wm: CMA-ES on pixels is not supported (the linear controller reads [z, h])")
+    if world_model is not None and not Path(world_model).is_file():
+        raise UserError(f"world-model checkpoint '{world_model}': no such file")
+    if seed < 0:
+        raise UserError(f"seed must be >= 0, got {seed}")
+    cfg = load_config(algo, config, **overrides)
+    if algo == "cmaes":
+        return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend)
+    if backend is not None and backend.name != "process":
+        raise UserError(f"--backend {backend.name} is for cmaes, not {algo}")
+    return train_sb3(algo, Path(out_dir), world_model, cfg, seed, device, progress_bar)

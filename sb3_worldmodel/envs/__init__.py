@@ -1,0 +1,34 @@
+"""
+CarRacing-v3: :class:`FastCarRacing` (bit-identical frames, ~3.5x the steps/s; registered with Gymnasium as
+``"sb3_worldmodel/CarRacingFast-v3"`` on import) and the factory every stage makes its envs with.
+"""
+
+from sb3_worldmodel.envs.car_racing import (
+    CAR_RACING_SOURCE_SHA256,
+    DEFAULT_ENV_ID,
+    FAST_ENV_ID,
+    FAST_ENV_ID_QUALIFIED,
+    STOCK_ENV_ID,
+    VERIFIED_GYMNASIUM,
+    FastCarRacing,
+    car_racing_source_hash,
+    fast_env_supported,
+    resolve_env_id,
+)
+from sb3_worldmodel.envs.factory import env_id, make_car_racing, make_raw_env
+
+__all__ = [
+    "CAR_RACING_SOURCE_SHA256",
+    "DEFAULT_ENV_ID",
+    "FAST_ENV_ID",
+    "FAST_ENV_ID_QUALIFIED",
+    "STOCK_ENV_ID",
+    "VERIFIED_GYMNASIUM",
+    "FastCarRacing",
+    "car_racing_source_hash",
+    "env_id",
+    "fast_env_supported",
+    "make_car_racing",
+    "make_raw_env",
+    "resolve_env_id",
+]

@@ -1,0 +1,40 @@
+"""The project's env factory: CarRacing-v3, fast (pixel-identical) by default."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from sb3_worldmodel.envs.car_racing import resolve_env_id
+
+
+def make_car_racing(fast: bool = True, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
+    """
+    Create CarRacing-v3 (``gym.make``, so with the usual TimeLimit of 1000 steps).
+
+    :param fast: use :class:`FastCarRacing` (identical observations, ~3.5x the steps/s) when the installed
+        gymnasium matches the verified one, else stock ``CarRacing-v3``.
+    :param render_mode: ``None``, ``"rgb_array"``, ``"state_pixels"`` or ``"human"``.
+    :param kwargs: forwarded to ``gym.make`` (``continuous``, ``domain_randomize``, ``lap_complete_percent``,
+        ``max_episode_steps``, ...).
+    :return: the environment.
+    """
+    return gym.make(resolve_env_id(fast), render_mode=render_mode, **kwargs)
+
+
+def env_id(fast: bool = True) -> str:
+    """Gym id of the CarRacing-v3 flavour the agents run on (the fast, pixel-identical one by default)."""
+    return resolve_env_id(fast)
+
+
+def make_raw_env(fast: bool = True, render_mode: str | None = None, max_episode_steps: int | None = None) -> gym.Env:
+    """
+    A CarRacing-v3 env with raw 96x96x3 frames.
+
+    :param fast: the fast pixel-identical CarRacing (:mod:`sb3_worldmodel.envs.car_racing`) instead of gymnasium's
+    :param render_mode: ``"rgb_array"`` for videos
+    :param max_episode_steps: cut episodes after this many steps (None: the env's 1000)
+    """
+    kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    return make_car_racing(fast=fast, render_mode=render_mode, **kwargs)

@@ -1,0 +1,61 @@
+"""Where worker tasks run: local worker processes or Ray actors (:mod:`sb3_worldmodel.parallel.ray`)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from sb3_worldmodel.errors import UserError
+
+BACKENDS = ("process", "ray")
+DEFAULT_TASK_TIMEOUT = 600.0  # seconds; a full 1000-step episode or rollout takes a few seconds on one core
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """
+    Where worker tasks (CMA-ES candidate episodes, evaluation episodes, rollouts) run: local worker processes, or
+    Ray actors on this machine or a cluster (:mod:`sb3_worldmodel.parallel.ray`, ``pip install -e ".[ray]"``).
+    Results are the same on both: every task is a function of its seed.
+    """
+
+    name: str = "process"
+    """``"process"`` (multiprocessing, the default) or ``"ray"``."""
+    ray_address: str | None = None
+    """Ray: cluster to join (``"auto"``, ``"HOST:6379"``, ``"ray://HOST:10001"``); None: ``RAY_ADDRESS`` if set,
+    else a local Ray instance on this machine."""
+    task_timeout: float | None = None
+    """Ray: seconds a task may run before it is counted as failed and retried (None: ``DEFAULT_TASK_TIMEOUT``)."""
+    max_attempts: int = 3
+    """Ray: a task whose worker dies or that times out this many times stops the run, with an error naming it."""
+    start_timeout: float = 300.0
+    """Ray: seconds to wait for a first worker to start (env built, world model or agent loaded) before giving up."""
+
+    def __post_init__(self) -> None:
+        if self.name not in BACKENDS:
+            raise UserError(f"--backend: unknown backend {self.name!r}; choose one of {', '.join(BACKENDS)}")
+        if self.name != "ray":
+            for flag, value in (("--ray-address", self.ray_address), ("--task-timeout", self.task_timeout)):
+                if value is not None:
+                    raise UserError(f"{flag} is for --backend ray, not --backend {self.name}")
+        if self.task_timeout is not None and not (0 < self.task_timeout < float("inf")):
+            raise UserError(f"--task-timeout: must be a positive number of seconds, got {self.task_timeout}")
+        if not (0 < self.start_timeout < float("inf")):
+            raise UserError(f"start_timeout must be a positive number of seconds, got {self.start_timeout}")
+        if self.max_attempts < 1:
+            raise UserError(f"max_attempts must be >= 1, got {self.max_attempts}")
+
+    @property
+    def timeout(self) -> float:
+        """The task timeout in seconds."""
+        return DEFAULT_TASK_TIMEOUT if self.task_timeout is None else float(self.task_timeout)
+
+
+def available_cpus() -> int:
+    """CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def default_workers(tasks: int) -> int:
+    """One worker per CPU core, at most one per task."""
+    return max(1, min(available_cpus(), tasks))

@@ -1,0 +1,1 @@
+"""Presets, experiments and agent settings (YAML), installed as ``sb3_worldmodel.train``."""
