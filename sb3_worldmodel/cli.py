@@ -25,6 +25,7 @@ from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
 from sb3_worldmodel.pipeline.config import PRESETS
 from sb3_worldmodel.pipeline.report import write_report
 from sb3_worldmodel.pipeline.stages import run_pipeline
+from sb3_worldmodel.play import play
 from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
 from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
 
@@ -357,6 +358,40 @@ def _register_evaluate(subparsers) -> None:
     _add_backend_flags(parser, "episodes")
 
 
+def _play(args: argparse.Namespace) -> None:
+    with _one_line_warnings("play"):
+        result = play(args.agent_dir, args.video, seed=args.seed, which=args.which, max_episode_steps=args.max_steps)
+    print(f"{args.agent_dir} on seed {result.seed}: return {result.episode_return:.1f} in {result.length} steps")
+    if result.video is not None:
+        print(f"wrote {result.video} ({result.frames} frames)")
+
+
+def _register_play(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "play",
+        "Play one episode as a side-by-side video: the real frame, the VAE's reconstruction and the MDN-RNN's "
+        "predicted next frame (world-model agents), with the running score and the actions.",
+        _play,
+    )
+    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`")
+    parser.add_argument(
+        "--video", metavar="FILE", help="write FILE.mp4 or FILE.gif; None: show the episode in a window"
+    )
+    parser.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=_default(play, "seed"),
+        help="episode seed (the first evaluation seed)",
+    )
+    parser.add_argument(
+        "--which", choices=["best", "last"], default=_default(play, "which"), help="model: selection winner or last"
+    )
+    parser.add_argument(
+        "--max-steps", type=positive_int, metavar="T", help="cut the episode after T steps; None: CarRacing's 1000"
+    )
+
+
 # --- collect / train-vae / train-mdrnn -------------------------------------------------------------------------
 def _non_negative_float(text: str) -> float:
     value = float(text)
@@ -642,6 +677,7 @@ REGISTRARS = [
     _register_bench,
     _register_train,
     _register_evaluate,
+    _register_play,
     _register_collect,
     _register_train_vae,
     _register_train_mdrnn,

@@ -40,7 +40,11 @@ def test_parameters_and_squashing():
     assert controller.weight.shape == (3, 288) and controller.bias.shape == (3,)
 
     raw = np.array([[-50.0, -50.0, -50.0], [0.0, 0.0, 0.0], [50.0, 50.0, 50.0]])
-    np.testing.assert_allclose(squash_actions(raw), [[-1, 0, 0], [0, 0.5, 0.5], [1, 1, 1]])
+    np.testing.assert_allclose(squash_actions(raw, "affine"), [[-1, 0, 0], [0, 0.5, 0.5], [1, 1, 1]])
+    # World Models' squashing (the default): the brake is off over half its range, and at W = 0
+    np.testing.assert_allclose(squash_actions(raw), [[-1, 0, 0], [0, 0.5, 0], [1, 1, 1]])
+    with pytest.raises(UserError, match="squash: 'tanh' is not one of"):
+        squash_actions(raw, "tanh")
 
     obs = np.random.default_rng(1).normal(size=(5, 288)).astype(np.float32)
     actions, state = controller.predict(obs, deterministic=True)
@@ -142,3 +146,14 @@ def test_cli_train(wm_path, tmp_path, capsys):
     info = json.loads((out / "agent.json").read_text())
     assert info["seed"] == 3 and info["config"]["popsize"] == 2 and info["config"]["max_episode_steps"] == 20
     assert info["config"]["generations"] == 1 and info["status"] == "done"
+
+
+def test_controller_files_keep_their_squashing(tmp_path):
+    params = np.random.default_rng(2).normal(size=867)
+    for squash in ("clip_brake", "affine"):
+        LinearController.from_params(params, squash=squash).save(tmp_path / f"{squash}.npz")
+        assert LinearController.load(tmp_path / f"{squash}.npz").squash == squash
+    weight, bias = LinearController.from_params(params).weight, LinearController.from_params(params).bias
+    with open(tmp_path / "legacy.npz", "wb") as file:  # written before the squashing was recorded
+        np.savez(file, weight=weight, bias=bias)
+    assert LinearController.load(tmp_path / "legacy.npz").squash == "affine"

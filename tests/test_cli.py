@@ -14,6 +14,7 @@ from sb3_worldmodel.data.collect import CollectConfig
 from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.models.world_model import init_world_model
 from sb3_worldmodel.pipeline.stages import run_pipeline
+from sb3_worldmodel.play import play
 from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig
 from sb3_worldmodel.training.vae import VAETrainConfig
 
@@ -25,6 +26,7 @@ LIBRARY = {
     "train-vae": VAETrainConfig,
     "train-mdrnn": MDRNNTrainConfig,
     "pipeline": run_pipeline,
+    "play": play,
 }
 """The library function or config dataclass behind each subcommand."""
 

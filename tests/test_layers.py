@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("training",),  # the epoch loop of the VAE and the MDN-RNN
     ("wrappers",),  # WorldModelObsWrapper, VecWorldModel
     ("agents",),  # agent folders, registry, CMA-ES, SB3 algorithms, pixel baselines, episodes
-    ("evaluate",),  # sb3-wm evaluate
+    ("evaluate", "play"),  # sb3-wm evaluate, sb3-wm play
     ("pipeline",),  # config, stages, report
     ("bench",),  # every benchmark
     ("cli",),  # sb3-wm

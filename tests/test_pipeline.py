@@ -94,12 +94,14 @@ def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
         for column in COLUMNS:
             result = json.loads((run_dir / "agents" / agent_folder(algo, column) / "eval.json").read_text())
             assert len(result["returns"]) == 2
-    for figure in ("fig4_cmaes.png", "fig5_training.png", "vae_reconstructions_wm1.png", "vae_reconstructions_wm2.png"):
+    figures = ("fig4_cmaes.png", "fig5_training.png", "returns_histograms.png", "vae_reconstructions_wm1.png")
+    for figure in (*figures, "vae_reconstructions_wm2.png"):
         assert (run_dir / "figures" / figure).stat().st_size > 1000
         assert f"figures/{figure}" in report
     stages = sorted(p.stem for p in (run_dir / "stages").glob("*.json"))
     assert "collect-wm2-policy" in stages and "train-mdrnn-wm2" in stages and "evaluate-ddpg-pixels" in stages
     assert "| CMA-ES |" in first.stdout  # the summary prints Table I
+    assert (run_dir / "videos" / "best.mp4").stat().st_size > 1000 and "(videos/best.mp4)" in report
 
 
 def test_smoke_pipeline_rerun_skips_every_stage(smoke_run, wheel_install):

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from sb3_worldmodel.agents.configs import CMAESConfig
-from sb3_worldmodel.agents.controller import LinearController
+from sb3_worldmodel.agents.controller import LEGACY_SQUASH, LinearController
 from sb3_worldmodel.agents.episodes import AgentSpec, make_runner
 from sb3_worldmodel.agents.folder import (
     AGENT_FILE,
@@ -161,6 +161,7 @@ def train_cmaes(
             "popsize": config.popsize,
             "trials": config.trials,
             "sigma0": config.sigma0,
+            "squash": config.squash,
         }
     es, start = state["es"], state["generation"]
     info = new_agent_info(
@@ -188,6 +189,7 @@ def train_cmaes(
         world_model=str(Path(world_model).resolve()),
         fast_env=config.fast_env,
         max_episode_steps=config.max_episode_steps,
+        squash=config.squash,
     )
     bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     try:
@@ -204,10 +206,10 @@ def train_cmaes(
                 best_index = int(np.argmax(fitness))
                 if fitness[best_index] > state["best_candidate_return"]:
                     state["best_candidate_return"] = float(fitness[best_index])
-                    LinearController.from_params(solutions[best_index], obs_size, action_dim).save(
+                    LinearController.from_params(solutions[best_index], obs_size, action_dim, config.squash).save(
                         out / BEST_CANDIDATE_FILE
                     )
-                mean_controller = LinearController.from_params(np.asarray(es.mean), obs_size, action_dim)
+                mean_controller = LinearController.from_params(np.asarray(es.mean), obs_size, action_dim, config.squash)
                 mean_controller.save(out / files["last"])
                 row = [done, float(fitness.max()), float(fitness.mean()), float(fitness.min()), float(es.sigma)]
                 _append_csv(
@@ -271,11 +273,13 @@ def _load_state(path: Path, config: CMAESConfig, seed: int) -> dict[str, Any]:
         raise UserError(f"CMA-ES state '{path}': unreadable ({exc}); delete it to start the run afresh") from None
     if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
         raise UserError(f"CMA-ES state '{path}': not a state this sb3-worldmodel wrote")
+    state.setdefault("squash", LEGACY_SQUASH)  # a state written before the squashing was a setting
     fixed: Sequence[tuple[str, Any]] = (
         ("seed", seed),
         ("popsize", config.popsize),
         ("trials", config.trials),
         ("sigma0", config.sigma0),
+        ("squash", config.squash),
     )
     for key, value in fixed:
         if state[key] != value:

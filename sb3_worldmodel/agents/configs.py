@@ -9,6 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from sb3_worldmodel.agents.controller import SQUASHES
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
@@ -80,3 +81,11 @@ class CMAESConfig(AgentConfig):
     """Initial CMA-ES step size."""
     workers: NonNegative[int] | None = None
     """Worker processes evaluating candidates (None: one per CPU core, at most popsize x trials; 0: in-process)."""
+    squash: str = "clip_brake"
+    """Actions from the controller's outputs: "clip_brake" (World Models': brake = clip(tanh, 0, 1)) or "affine"
+    (brake = (tanh + 1) / 2, braking at 0.5 at W = 0); measured in docs/results.md."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.squash not in SQUASHES:
+            raise UserError(f"squash: {self.squash!r} is not one of {', '.join(SQUASHES)}")

@@ -11,11 +11,30 @@ from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write
 
 
-def squash_actions(raw: np.ndarray) -> np.ndarray:
-    """World Models' squashing: steering tanh in [-1, 1]; gas and brake (tanh + 1) / 2 in [0, 1]."""
+def squash_actions(raw: np.ndarray, squash: str = "clip_brake") -> np.ndarray:
+    """
+    The controller's raw outputs W obs + b -> CarRacing actions [steer, gas, brake]; steer = tanh in [-1, 1].
+
+    :param squash: ``"clip_brake"`` (World Models' carracing/model.py, the default): gas = (tanh + 1) / 2,
+        brake = clip(tanh, 0, 1), so the brake is off over half its range and at W = 0; ``"affine"``: gas and
+        brake = (tanh + 1) / 2, which brakes at 0.5 at W = 0 (this project's squashing before the choice was
+        measured; docs/results.md)
+    """
+    if squash not in SQUASHES:
+        raise UserError(f"squash: {squash!r} is not one of {', '.join(SQUASHES)}")
     action = np.tanh(raw)
-    action[..., 1:] = (action[..., 1:] + 1.0) / 2.0
+    action[..., 1] = (action[..., 1] + 1.0) / 2.0
+    if squash == "clip_brake":
+        action[..., 2] = np.clip(action[..., 2], 0.0, 1.0)
+    else:
+        action[..., 2] = (action[..., 2] + 1.0) / 2.0
     return action
+
+
+SQUASHES = ("clip_brake", "affine")
+"""The action squashings a controller can use (:func:`squash_actions`)."""
+LEGACY_SQUASH = "affine"
+"""The squashing of controller files that do not name one (written before the choice existed)."""
 
 
 class LinearController:
@@ -24,15 +43,18 @@ class LinearController:
 
     :param weight: W, shape (action_dim, obs_size)
     :param bias: b, shape (action_dim,)
+    :param squash: how raw outputs become actions (:data:`SQUASHES`)
     """
 
-    def __init__(self, weight: np.ndarray, bias: np.ndarray) -> None:
+    def __init__(self, weight: np.ndarray, bias: np.ndarray, squash: str = "clip_brake") -> None:
+        if squash not in SQUASHES:
+            raise UserError(f"squash: {squash!r} is not one of {', '.join(SQUASHES)}")
         weight, bias = np.asarray(weight, dtype=np.float64), np.asarray(bias, dtype=np.float64)
         assert weight.ndim == 2 and bias.shape == (weight.shape[0],), (
             f"LinearController: weight must be (action_dim, obs_size) and bias (action_dim,), "
             f"got {weight.shape} and {bias.shape}"
         )
-        self.weight, self.bias = weight, bias
+        self.weight, self.bias, self.squash = weight, bias, squash
 
     @property
     def obs_size(self) -> int:
@@ -48,7 +70,9 @@ class LinearController:
         return action_dim * (obs_size + 1)
 
     @classmethod
-    def from_params(cls, params: np.ndarray, obs_size: int = 288, action_dim: int = 3) -> LinearController:
+    def from_params(
+        cls, params: np.ndarray, obs_size: int = 288, action_dim: int = 3, squash: str = "clip_brake"
+    ) -> LinearController:
         """From a flat vector: W row by row, then b."""
         params = np.asarray(params, dtype=np.float64)
         expected = cls.n_params(obs_size, action_dim)
@@ -57,7 +81,7 @@ class LinearController:
             f"{action_dim} actions, got shape {params.shape}"
         )
         split = action_dim * obs_size
-        return cls(params[:split].reshape(action_dim, obs_size), params[split:])
+        return cls(params[:split].reshape(action_dim, obs_size), params[split:], squash)
 
     @property
     def params(self) -> np.ndarray:
@@ -71,7 +95,7 @@ class LinearController:
             f"LinearController: expected observations of shape ({self.obs_size},) or (N, {self.obs_size}), "
             f"got {observation.shape}; wrap the env with the agent's world model (agent.wrap_env)"
         )
-        return squash_actions(observation @ self.weight.T + self.bias).astype(np.float32)
+        return squash_actions(observation @ self.weight.T + self.bias, self.squash).astype(np.float32)
 
     def predict(
         self,
@@ -84,11 +108,11 @@ class LinearController:
         return self.act(observation), None
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write ``weight`` and ``bias`` to an .npz file, atomically."""
+        """Write ``weight``, ``bias`` and the squashing to an .npz file, atomically."""
 
         def write(tmp: str) -> None:
             with open(tmp, "wb") as file:  # a file object: np.savez would append ".npz" to a name
-                np.savez(file, weight=self.weight, bias=self.bias)
+                np.savez(file, weight=self.weight, bias=self.bias, squash=np.array(self.squash))
 
         atomic_write(path, write)
 
@@ -102,9 +126,10 @@ class LinearController:
             raise UserError(f"controller '{path}': no such file")
         try:
             with np.load(path) as data:
-                return cls(data["weight"], data["bias"])
+                squash = str(data["squash"]) if "squash" in data.files else LEGACY_SQUASH
+                return cls(data["weight"], data["bias"], squash)
         except (OSError, ValueError, KeyError, AssertionError) as exc:
             raise UserError(f"controller '{path}': not a controller file ({exc})") from None
 
     def __repr__(self) -> str:
-        return f"LinearController(obs_size={self.obs_size}, action_dim={self.action_dim})"
+        return f"LinearController(obs_size={self.obs_size}, action_dim={self.action_dim}, squash={self.squash!r})"

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import multiprocessing
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -88,21 +89,24 @@ class AgentSpec:
     max_episode_steps: int | None = None
     """Cut episodes after this many steps (None: CarRacing's 1000)."""
 
-    def build(self) -> tuple[Agent | None, gym.Env]:
+    squash: str = "clip_brake"
+    """How controller tasks' outputs become actions (:data:`~sb3_worldmodel.agents.controller.SQUASHES`)."""
+
+    def build(self) -> tuple[Agent | Callable[[np.ndarray], LinearController], gym.Env]:
+        """The env, and the agent; for controller tasks, what makes a controller from a task's parameters."""
         if self.world_model is not None:
-            return None, WorldModelObsWrapper(
-                make_raw_env(self.fast_env, None, self.max_episode_steps), self.world_model
-            )
+            env = WorldModelObsWrapper(make_raw_env(self.fast_env, None, self.max_episode_steps), self.world_model)
+            sizes = {"obs_size": env.observation_space.shape[0], "action_dim": env.action_space.shape[0]}
+            return functools.partial(LinearController.from_params, **sizes, squash=self.squash), env
         agent = load_agent(self.agent_dir, self.which, device="cpu", check_hash=False)
         return agent, agent.make_env(max_episode_steps=self.max_episode_steps)
 
 
-def _episode(agent: Agent | None, env: gym.Env, task: tuple[int, bool, np.ndarray | None]) -> tuple[float, int]:
+def _episode(
+    agent: Agent | Callable[[np.ndarray], LinearController], env: gym.Env, task: EpisodeTask
+) -> tuple[float, int]:
     seed, deterministic, params = task
-    if params is not None:
-        policy = LinearController.from_params(params, env.observation_space.shape[0], env.action_space.shape[0])
-    else:
-        policy = agent
+    policy = agent if params is None else agent(params)
     return run_episode(policy, env, seed, deterministic)
 
 

@@ -132,6 +132,53 @@ def _figure_training(run_dir: Path, path: Path, window: int = 100) -> bool:
     return True
 
 
+def _figure_returns(run_dir: Path, path: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = []
+    for algo in ALGOS:
+        for column in COLUMNS:
+            result = read_eval(run_dir / "agents" / agent_folder(algo, column))
+            if result is not None:
+                results.append((f"{ALGO_NAMES[algo]} {COLUMN_NAMES[column]}", np.asarray(result["returns"], float)))
+    if not results:
+        return False
+    columns = min(3, len(results))
+    rows = -(-len(results) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3 * rows), squeeze=False)
+    low = min(r.min() for _, r in results)
+    high = max(max(r.max() for _, r in results), 900.0)
+    bins = np.linspace(min(low, 0.0), high, 31)
+    for ax, (name, returns) in zip(axes.flat, results, strict=False):
+        ax.hist(returns, bins=bins, color="tab:blue", alpha=0.8)
+        ax.axvline(returns.mean(), color="black", lw=1, label=f"mean {returns.mean():.0f}")
+        ax.axvline(900, color="tab:red", lw=1, ls="--", label="solved (900)")
+        ax.set(title=f"{name} (n={len(returns)})", xlabel="episode return", ylabel="episodes")
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(results) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    _save_figure(fig, path)
+    return True
+
+
+def best_agent(run_dir: Path) -> tuple[str, float] | None:
+    """The evaluated agent folder of the run with the highest mean return, and that mean."""
+    best = None
+    for algo in ALGOS:
+        for column in COLUMNS:
+            name = agent_folder(algo, column)
+            result = read_eval(run_dir / "agents" / name)
+            if result is not None:
+                mean = float(np.mean(result["returns"]))
+                if best is None or mean > best[1]:
+                    best = (name, mean)
+    return best
+
+
 def _save_figure(fig, path: Path) -> None:
     import matplotlib.pyplot as plt
 
@@ -176,12 +223,25 @@ def write_report(run_dir: str | os.PathLike) -> Path:
         f"(Experiment 4). The paper evaluated on CarRacing-v0, this run on CarRacing-v3. Ha & Schmidhuber: "
         f"{HA_SCHMIDHUBER} (CMA-ES, population 64 x 16 trials).",
         "",
+    ]
+    best = best_agent(run_dir)
+    video = run_dir / "videos" / "best.mp4"
+    if best is not None:
+        lines += [f"Best agent: `agents/{best[0]}` ({best[1]:.0f} mean over its evaluation episodes)."]
+        if video.is_file():
+            lines += [
+                f"[Video of one of its episodes](videos/{video.name}): the real frame, the VAE's reconstruction and "
+                f"the MDN-RNN's predicted next frame (`sb3-wm play {run_dir}/agents/{best[0]} --video FILE`).",
+            ]
+        lines += [""]
+    lines += [
         "## Figures",
         "",
     ]
     for title, name, draw in (
         ("CMA-ES best and mean return per generation (Fig. 4)", "fig4_cmaes.png", _figure_cmaes),
         ("DDPG and PPO training returns, rolling 100 average (Fig. 5)", "fig5_training.png", _figure_training),
+        ("Per-episode returns of each agent's evaluation", "returns_histograms.png", _figure_returns),
     ):
         if draw(run_dir, figures / name):
             lines += [f"![{title}](figures/{name})", ""]

@@ -25,7 +25,8 @@ from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.files import atomic_write
 from sb3_worldmodel.models.world_model import init_world_model
 from sb3_worldmodel.pipeline.config import PipelineConfig, load_pipeline_config, read_experiments
-from sb3_worldmodel.pipeline.report import agent_folder, write_report
+from sb3_worldmodel.pipeline.report import agent_folder, best_agent, write_report
+from sb3_worldmodel.play import play
 from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
 from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
 
@@ -237,9 +238,23 @@ class Pipeline:
                 if experiments[number]["world_model"] == "wm2":
                     for algo in experiments[number]["agents"]:
                         self._agent(algo, "wm2", wm2)
+        self._video_of_best()
         report = write_report(self.run_dir)
         print(self.summary(report))
         return report
+
+    def _video_of_best(self) -> None:
+        best = best_agent(self.run_dir)
+        if best is None:
+            return
+        video = self.run_dir / "videos" / "best.mp4"
+
+        def run() -> tuple[int, str]:
+            agent_dir = self.run_dir / "agents" / best[0]
+            result = play(agent_dir, video, max_episode_steps=self.config.eval_max_episode_steps)
+            return result.length, f"{best[0]} on seed {result.seed}: return {result.episode_return:.1f} -> {video}"
+
+        self._stage("video-best", run)
 
     def summary(self, report: Path) -> str:
         ran = sum(r.seconds for r in self.records)

@@ -1,5 +1,5 @@
 # CMA-ES on the linear controller a = W [z, h] + b (`sb3-wm train cmaes --wm FILE`): 867 parameters for the
-# 288-d observation and 3 actions; steering = tanh, gas and brake = (tanh + 1) / 2 (World Models' squashing).
+# 288-d observation and 3 actions; steering = tanh, gas = (tanh + 1) / 2, brake = clip(tanh, 0, 1) (World Models').
 # These are also the defaults of sb3_worldmodel.agents.CMAESConfig.
 # Use: sb3-wm train cmaes --wm runs/x/world_model.pt --out runs/x/cmaes --config train/agents/cmaes.yaml
 algo: cmaes
@@ -15,3 +15,5 @@ eval_every: 10             # model selection: every 10 generations the distribut
 eval_episodes: 10          # ... 10 fixed test episodes (seeds 900000 .. 900009); the best is best_model.npz
 max_episode_steps: null    # null: CarRacing's 1000 steps
 fast_env: true             # the fast pixel-identical CarRacing-v3 (false = --stock-env)
+squash: clip_brake         # brake = clip(tanh, 0, 1) as in World Models' carracing/model.py; "affine": brake =
+                           # (tanh + 1) / 2, which brakes at 0.5 at W = 0 (measured: docs/results.md)

@@ -1,0 +1,261 @@
+"""
+``sb3-wm play``: one episode of an agent as a side-by-side video, what the car sees next to what its world model
+makes of it. Panels: the real frame, the VAE's reconstruction of it, and the MDN-RNN's prediction of the next
+frame (the mean of its most likely mixture component, decoded); pixel agents show the real frame and their
+grayscale input. A bar on top shows the running score and the actions.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import torch
+
+from sb3_worldmodel.agents.episodes import like_a_worker
+from sb3_worldmodel.agents.folder import EVAL_SEED, OBS_WORLD_MODEL, Agent, load_agent
+from sb3_worldmodel.envs.factory import make_raw_env
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.files import atomic_write
+
+PANEL = 192
+"""Side of each panel in pixels."""
+BAR = 34
+"""Height of the score and action bar."""
+VIDEO_SUFFIXES = (".mp4", ".gif")
+
+
+class _LastFrame(gym.Wrapper):
+    """Keeps the raw frame the env returned last, under the agent's observation wrappers."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.frame: np.ndarray | None = None
+
+    def reset(self, **kwargs):
+        self.frame, info = self.env.reset(**kwargs)
+        return self.frame, info
+
+    def step(self, action):
+        self.frame, *rest = self.env.step(action)
+        return (self.frame, *rest)
+
+
+def _panel(image: np.ndarray, title: str) -> np.ndarray:
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    panel = cv2.resize(image, (PANEL, PANEL), interpolation=cv2.INTER_NEAREST)
+    (width, height), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)
+    cv2.rectangle(panel, (0, 0), (width + 8, height + 8), (0, 0, 0), thickness=-1)
+    cv2.putText(panel, title, (4, height + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    return panel
+
+
+def _bar(width: int, score: float, step: int, action: np.ndarray) -> np.ndarray:
+    bar = np.zeros((BAR, width, 3), dtype=np.uint8)
+    steer, gas, brake = (float(a) for a in np.ravel(action)[:3])
+    text = f"step {step:4d}   score {score:7.1f}   steer {steer:+.2f}  gas {gas:.2f}  brake {brake:.2f}"
+    cv2.putText(bar, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return bar
+
+
+class PanelRenderer:
+    """Turns one step of an agent (raw frame, observation) into the side-by-side picture."""
+
+    def __init__(self, agent: Agent) -> None:
+        self.agent = agent
+        self.world_model = agent.world_model if agent.obs_mode == OBS_WORLD_MODEL else None
+
+    @torch.no_grad()
+    def _decode(self, z: np.ndarray) -> np.ndarray:
+        vae = self.world_model.vae
+        x = vae.decode(torch.as_tensor(z, dtype=torch.float32, device=self.world_model.device).reshape(1, -1))
+        return (x[0].clamp(0, 1) * 255).round().byte().permute(1, 2, 0).cpu().numpy()
+
+    @torch.no_grad()
+    def predicted_z(self, observation: np.ndarray) -> np.ndarray:
+        """The MDN-RNN's guess of the next z from the h in ``observation``: its most likely component's mean."""
+        config = self.world_model.config
+        h = torch.as_tensor(observation[config.z_size :], dtype=torch.float32, device=self.world_model.device)
+        output = self.world_model.mdrnn.predict((h.reshape(1, -1), None))
+        best = int(output.log_pi[0].argmax())
+        return output.mus[0, best].cpu().numpy()
+
+    def render(self, frame: np.ndarray, observation: np.ndarray, next_observation: np.ndarray) -> list[np.ndarray]:
+        """The panels of one step: the frame and observation before the action, the observation after it."""
+        panels = [_panel(frame, "real frame")]
+        if self.world_model is not None:
+            z_size = self.world_model.config.z_size
+            panels.append(_panel(self._decode(observation[:z_size]), "VAE reconstruction"))
+            panels.append(_panel(self._decode(self.predicted_z(next_observation)), "MDN-RNN: next frame"))
+        else:
+            panels.append(_panel(np.asarray(observation)[-1], "agent input (gray)"))
+        return panels
+
+
+@dataclass
+class PlayResult:
+    """One played episode."""
+
+    seed: int
+    episode_return: float
+    length: int
+    video: Path | None
+    frames: int
+
+
+def play_episode(
+    agent: Agent,
+    seed: int = EVAL_SEED,
+    on_frame: Callable[[np.ndarray], None] | None = None,
+    max_episode_steps: int | None = None,
+    deterministic: bool = True,
+) -> tuple[float, int]:
+    """
+    Play one episode of ``agent`` from ``reset(seed=seed)``, calling ``on_frame`` with each side-by-side picture.
+
+    :return: (return, length), the same as an evaluation episode on that seed
+    """
+    recorder = _LastFrame(make_raw_env(agent.info.get("fast_env", True), None, max_episode_steps))
+    env = agent.wrap_env(recorder)
+    renderer = PanelRenderer(agent)
+    total, length = 0.0, 0
+    try:
+        with like_a_worker():
+            observation, _ = env.reset(seed=seed)
+            torch.manual_seed(seed)
+            state, episode_start = None, np.ones((1,), dtype=bool)
+            while True:
+                frame = recorder.frame
+                action, state = agent.predict(
+                    observation, state=state, episode_start=episode_start, deterministic=deterministic
+                )
+                next_observation, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                length += 1
+                episode_start = np.zeros((1,), dtype=bool)
+                if on_frame is not None:
+                    panels = renderer.render(frame, observation, next_observation)
+                    row = np.concatenate(panels, axis=1)
+                    on_frame(np.concatenate([_bar(row.shape[1], total, length, action), row], axis=0))
+                observation = next_observation
+                if terminated or truncated:
+                    return total, length
+    finally:
+        env.close()
+
+
+class _VideoFile:
+    """Frames to an mp4 (OpenCV) or a GIF (Pillow: every ``gif_every``-th frame, scaled by ``gif_scale``)."""
+
+    def __init__(self, path: Path, fps: int, gif_every: int = 3, gif_scale: float = 0.5) -> None:
+        self.path, self.fps = path, fps
+        self.gif = path.suffix.lower() == ".gif"
+        self.gif_every, self.gif_scale = gif_every, gif_scale
+        self.frames: list[np.ndarray] = []
+        self.count = 0
+        self.writer = None
+        self.partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+
+    def add(self, frame: np.ndarray) -> None:
+        self.count += 1
+        if self.gif:
+            if (self.count - 1) % self.gif_every == 0:
+                size = (int(frame.shape[1] * self.gif_scale), int(frame.shape[0] * self.gif_scale))
+                self.frames.append(cv2.resize(frame, size, interpolation=cv2.INTER_AREA))
+            return
+        if self.writer is None:
+            height, width = frame.shape[:2]
+            self.writer = cv2.VideoWriter(str(self.partial), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height))
+            if not self.writer.isOpened():
+                raise UserError(f"--video '{self.path}': OpenCV cannot write an mp4 file there")
+        self.writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        if self.gif:
+            from PIL import Image
+
+            images = [
+                Image.fromarray(frame).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for frame in self.frames
+            ]
+            duration = round(1000 * self.gif_every / self.fps)
+
+            def write(tmp: str) -> None:
+                images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0)
+
+            atomic_write(self.path, write)
+            return
+        if self.writer is not None:
+            self.writer.release()
+            os.replace(self.partial, self.path)
+
+
+def play(
+    agent: Agent | str | os.PathLike,
+    video: str | os.PathLike | None = None,
+    seed: int = EVAL_SEED,
+    which: str = "best",
+    max_episode_steps: int | None = None,
+    fps: int = 50,
+) -> PlayResult:
+    """
+    ``sb3-wm play``: one episode as a side-by-side video file (.mp4 or .gif), or in a window without ``video``.
+
+    :param agent: an agent folder (or ``Agent``)
+    :param video: the file to write; None: show the episode in a window (needs a display)
+    :param seed: the episode's seed (default: the first evaluation seed)
+    :param which: "best" or "last" model of the folder
+    :param max_episode_steps: cut the episode after this many steps (None: CarRacing's 1000)
+    :param fps: frames per second of the video (CarRacing runs at 50)
+    :raises UserError: a bad agent folder, video suffix or output path, or no display for a window
+    """
+    if not isinstance(agent, Agent):
+        agent = load_agent(agent, which)
+    if seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}")
+    if video is None:
+        return _play_in_window(agent, seed, max_episode_steps, fps)
+    path = Path(video)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise UserError(f"--video '{path}': give a .mp4 or .gif file name")
+    if path.is_dir():
+        raise UserError(f"--video '{path}': is a folder; give a file name ending in .mp4 or .gif")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = _VideoFile(path, fps)
+    episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps)
+    writer.close()
+    return PlayResult(seed, episode_return, length, path, writer.count)
+
+
+def _play_in_window(agent: Agent, seed: int, max_episode_steps: int | None, fps: int) -> PlayResult:
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UserError("play: no display to open a window on; write a video instead with --video FILE.mp4")
+    import pygame
+
+    pygame.init()
+    clock = pygame.time.Clock()
+    screen: Any = None
+    frames = 0
+
+    def show(frame: np.ndarray) -> None:
+        nonlocal screen, frames
+        if screen is None:
+            screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+            pygame.display.set_caption("sb3-wm play")
+        pygame.event.pump()
+        screen.blit(pygame.surfarray.make_surface(frame.swapaxes(0, 1)), (0, 0))
+        pygame.display.flip()
+        clock.tick(fps)
+        frames += 1
+
+    try:
+        episode_return, length = play_episode(agent, seed, show, max_episode_steps)
+    finally:
+        pygame.quit()
+    return PlayResult(seed, episode_return, length, None, frames)

@@ -1,0 +1,64 @@
+"""`sb3-wm play`: the side-by-side episode video is the evaluation episode of that seed, as mp4 or GIF."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from sb3_worldmodel import agents
+from sb3_worldmodel.agents import LinearController
+from sb3_worldmodel.cli import main
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.evaluate import evaluate_agent
+from sb3_worldmodel.files import write_json
+from sb3_worldmodel.play import BAR, PANEL, play
+
+STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def controller_dir(tmp_path_factory, wm_path):
+    """An agent folder holding a linear controller on the untrained world model."""
+    agent_dir = tmp_path_factory.mktemp("play") / "agent"
+    agent_dir.mkdir()
+    info = agents.folder.new_agent_info("cmaes", agent_dir, agents.CMAESConfig(), 0, wm_path)
+    write_json(agent_dir / agents.AGENT_FILE, info)
+    rng = np.random.default_rng(0)
+    controller = LinearController(rng.normal(0, 0.1, (3, 288)), np.array([0.0, 1.0, 0.0]))
+    controller.save(agent_dir / agents.MODEL_FILES["cmaes"]["best"])
+    return agent_dir
+
+
+def test_mp4_shows_the_evaluation_episode(controller_dir, tmp_path):
+    result = play(controller_dir, tmp_path / "episode.mp4", seed=1_000_003, max_episode_steps=STEPS)
+    evaluation = evaluate_agent(controller_dir, seeds=[1_000_003], workers=0, max_episode_steps=STEPS)
+    assert result.length == STEPS and result.episode_return == pytest.approx(evaluation.returns[0], abs=1e-9)
+    video = cv2.VideoCapture(str(result.video))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == STEPS
+    assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 3 * PANEL
+    assert int(video.get(cv2.CAP_PROP_FRAME_HEIGHT)) == PANEL + BAR
+    ok, frame = video.read()
+    assert ok and frame.std() > 5  # a picture, not a blank
+
+
+def test_gif_is_subsampled_and_small(controller_dir, tmp_path):
+    result = play(controller_dir, tmp_path / "episode.gif", max_episode_steps=STEPS)
+    with Image.open(result.video) as gif:
+        assert gif.n_frames == -(-STEPS // 3)
+        assert gif.size == (3 * PANEL // 2, (PANEL + BAR) // 2)
+    assert result.video.stat().st_size < 2_000_000
+
+
+def test_bad_video_paths_are_one_line_errors(controller_dir, tmp_path, capsys):
+    with pytest.raises(UserError, match=r"give a \.mp4 or \.gif"):
+        play(controller_dir, tmp_path / "episode.avi", max_episode_steps=STEPS)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["play", str(controller_dir), "--video", str(tmp_path / "x.txt")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    with pytest.raises(SystemExit):
+        main(["play", str(tmp_path / "nowhere"), "--video", str(tmp_path / "x.mp4")])
+    assert "no such folder" in capsys.readouterr().err
