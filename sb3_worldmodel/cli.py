@@ -12,7 +12,7 @@ from typing import Any
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.folder import load_agent
-from sb3_worldmodel.agents.registry import ALGOS
+from sb3_worldmodel.agents.registry import ALGOS, SB3_ALGOS
 from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.bench import SECTIONS, run_bench
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
@@ -179,8 +179,8 @@ class _one_line_warnings:
 
 def _train(args: argparse.Namespace) -> None:
     per_algo = {
-        "timesteps": ("ppo", "ddpg"),
-        "n_envs": ("ppo", "ddpg"),
+        "timesteps": SB3_ALGOS,
+        "n_envs": SB3_ALGOS,
         "generations": ("cmaes",),
         "popsize": ("cmaes",),
         "trials": ("cmaes",),
@@ -229,7 +229,8 @@ def _register_train(subparsers) -> None:
     parser = _add(
         subparsers,
         "train",
-        "Train a CMA-ES controller, PPO or DDPG agent on world-model observations (or PPO/DDPG on pixels) into an "
+        "Train a CMA-ES controller or an SB3 agent (PPO, DDPG, SAC, TQC) on world-model observations (or an SB3 "
+        "agent on pixels) into an "
         "agent folder; rerun the same command to resume.",
         _train,
     )
@@ -237,14 +238,14 @@ def _register_train(subparsers) -> None:
     obs = parser.add_mutually_exclusive_group(required=True)
     obs.add_argument("--wm", metavar="FILE", help="world-model checkpoint: agents read its [z, h] observations")
     obs.add_argument(
-        "--pixels", action="store_true", help="pixel baseline: 2 stacked 64x64 grayscale frames (ppo, ddpg)"
+        "--pixels", action="store_true", help="pixel baseline: 2 stacked 64x64 grayscale frames (SB3 algorithms)"
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="agent folder to write (or resume)")
     parser.add_argument(
         "--timesteps",
         type=positive_int,
         metavar="N",
-        help="ppo/ddpg: total env steps; None: the config's (paper: 250000 ppo, 500000 ddpg)",
+        help="SB3 algorithms: total env steps; None: the config's (paper: 250000 ppo, 500000 ddpg)",
     )
     parser.add_argument(
         "--generations",
@@ -253,7 +254,7 @@ def _register_train(subparsers) -> None:
         help="cmaes: generations to run; None: the config's (paper: 250)",
     )
     parser.add_argument(
-        "--n-envs", type=positive_int, metavar="E", help="ppo/ddpg: parallel envs; None: the config's (paper: 16)"
+        "--n-envs", type=positive_int, metavar="E", help="SB3 algorithms: parallel envs; None: the config's (paper: 16)"
     )
     parser.add_argument("--seed", type=_non_negative_int, default=_default(train_agent, "seed"), help="run seed")
     parser.add_argument(

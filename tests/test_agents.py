@@ -66,8 +66,8 @@ def test_config_overrides_and_errors(tmp_path):
         load_config("ppo", tmp_path / "missing.yaml")
     with pytest.raises(UserError, match="PPO needs at least 2"):
         load_config("ppo", {"batch_size": 1})
-    with pytest.raises(UserError, match="unknown algorithm 'sac'"):
-        load_config("sac")
+    with pytest.raises(UserError, match="unknown algorithm 'a2c'"):
+        load_config("a2c")
 
 
 def test_clip_range_schedule_decays_per_update():
@@ -183,8 +183,27 @@ def test_training_input_errors(wm_path, tmp_path):
     with pytest.raises(UserError, match="no such file"):
         train_agent("ppo", tmp_path / "a", tmp_path / "missing.pt")
     with pytest.raises(UserError, match="unknown algorithm"):
-        train_agent("sac", tmp_path / "a", wm_path)
+        train_agent("a2c", tmp_path / "a", wm_path)
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "something").write_text("x")
     with pytest.raises(UserError, match="not empty and holds no agent.json"):
         train_agent("ppo", tmp_path / "full", wm_path, config=SB3_TEST_CONFIG)
+
+
+@pytest.mark.parametrize("algo", ["sac", "tqc"])
+def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, wm_path, tmp_path):
+    from sb3_worldmodel.agents import WorldModelExtractor
+
+    out = tmp_path / algo
+    config = {**SB3_TEST_CONFIG, "learning_starts": 50, "batch_size": 16, "buffer_size": 1000}
+    train_agent(algo, out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+    agent = load_agent(out, which="last")
+    assert type(agent.policy).__name__ == algo.upper()
+    extractor = agent.policy.policy.actor.features_extractor
+    assert isinstance(extractor, WorldModelExtractor) and extractor.features_dim == 512
+    if algo == "tqc":
+        assert agent.policy.policy.critic.n_quantiles == 25
+    result = evaluate_agent(out, episodes=2, workers=0, max_episode_steps=50)
+    assert len(result.returns) == 2 and all(length == 50 for length in result.lengths)
+    with pytest.raises(UserError, match="ent_coef must be"):
+        load_config(algo, {"ent_coef": "lots"})

@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from stable_baselines3 import DDPG, PPO
+from sb3_contrib import TQC
+from stable_baselines3 import DDPG, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from torch import nn
 
@@ -185,6 +186,84 @@ def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
     }
 
 
+@dataclass
+class OffPolicyConfig(SB3AgentConfig):
+    """SAC and TQC (not in the paper): SB3's defaults, with the paper's 512 features layer in front of both heads."""
+
+    timesteps: Positive[int] = 500_000
+    """Total env steps (DDPG's budget in the paper)."""
+    learning_rate: Positive[float] = 3e-4
+    """Adam learning rate of actor, critics and entropy coefficient (SB3's default)."""
+    buffer_size: Positive[int] = 300_000
+    """Replay buffer size (300,000 [z, h] transitions are ~0.7 GB)."""
+    batch_size: Positive[int] = 256
+    """Minibatch per gradient step (SB3's default)."""
+    learning_starts: NonNegative[int] = 5_000
+    """Random-action steps before learning starts."""
+    tau: Probability = 0.005
+    """Target networks' soft-update rate."""
+    train_freq: Positive[int] = 1
+    """Update every this many steps of every env."""
+    gradient_steps: int = 1
+    """Gradient steps per update; -1: one per transition collected."""
+    ent_coef: str = "auto"
+    """Entropy coefficient: "auto" (learnt, SB3's default), "auto_0.1" (learnt from 0.1) or a number."""
+    qf_arch: list[Positive[int]] = field(default_factory=lambda: [256, 256])
+    """Critic hidden layers after the features layer."""
+    use_sde: bool = False
+    """Generalised state-dependent exploration (gSDE) instead of independent Gaussian noise."""
+    sde_sample_freq: int = -1
+    """With gSDE: resample the exploration matrix every this many steps (-1: once per rollout)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.gradient_steps == 0 or self.gradient_steps < -1:
+            raise UserError(f"gradient_steps must be >= 1, or -1 (one per transition), got {self.gradient_steps}")
+        if not self.ent_coef.startswith("auto"):
+            try:
+                float(self.ent_coef)
+            except ValueError:
+                raise UserError(f"ent_coef must be 'auto', 'auto_X' or a number, got {self.ent_coef!r}") from None
+
+
+@dataclass
+class TQCConfig(OffPolicyConfig):
+    """TQC (sb3-contrib): SAC with distributional critics whose top quantiles are dropped."""
+
+    n_quantiles: Positive[int] = 25
+    """Quantiles per critic (sb3-contrib's default)."""
+    n_critics: Positive[int] = 2
+    """Critics."""
+    top_quantiles_to_drop_per_net: NonNegative[int] = 2
+    """Quantiles dropped per critic to curb overestimation."""
+
+
+def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[str, Any]:
+    """SAC's (and TQC's) constructor arguments: the 512 features layer, then SB3's heads."""
+    policy_kwargs = _shared_policy_kwargs(config, pixels)
+    policy_kwargs["net_arch"] = {"pi": list(config.pi_arch), "qf": list(config.qf_arch)}
+    ent_coef: str | float = config.ent_coef if config.ent_coef.startswith("auto") else float(config.ent_coef)
+    kwargs = {
+        "policy": "CnnPolicy" if pixels else "MlpPolicy",
+        "learning_rate": config.learning_rate,
+        "buffer_size": config.buffer_size,
+        "learning_starts": config.learning_starts,
+        "batch_size": config.batch_size,
+        "tau": config.tau,
+        "gamma": config.gamma,
+        "train_freq": config.train_freq,
+        "gradient_steps": config.gradient_steps,
+        "ent_coef": ent_coef,
+        "use_sde": config.use_sde,
+        "sde_sample_freq": config.sde_sample_freq,
+        "policy_kwargs": policy_kwargs,
+    }
+    if isinstance(config, TQCConfig):
+        policy_kwargs.update(n_quantiles=config.n_quantiles, n_critics=config.n_critics)
+        kwargs["top_quantiles_to_drop_per_net"] = config.top_quantiles_to_drop_per_net
+    return kwargs
+
+
 @dataclass(frozen=True)
 class SB3Algorithm:
     """An SB3 algorithm as ``sb3-wm train`` runs it."""
@@ -208,5 +287,7 @@ SB3_ALGORITHMS: dict[str, SB3Algorithm] = {
     for algo in (
         SB3Algorithm("ppo", "PPO", PPO, PPOConfig, ppo_kwargs, ppo_resumed),
         SB3Algorithm("ddpg", "DDPG", DDPG, DDPGConfig, ddpg_kwargs),
+        SB3Algorithm("sac", "SAC", SAC, OffPolicyConfig, off_policy_kwargs),
+        SB3Algorithm("tqc", "TQC", TQC, TQCConfig, off_policy_kwargs),
     )
 }

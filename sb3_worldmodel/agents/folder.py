@@ -2,9 +2,9 @@
 The agent folder that ``sb3-wm train`` writes, and :func:`load_agent`, which rebuilds the agent from it::
 
     agent.json          algorithm, observation mode, world model (path, sha256), config, seeds, versions, env id
-    model.zip           last SB3 model (PPO/DDPG)          | controller.npz  last CMA-ES distribution mean
-    best_model.zip      model-selection winner (PPO/DDPG)  | best_model.npz  model-selection winner (CMA-ES)
-    episodes.csv        every training episode's return (PPO/DDPG)
+    model.zip           last SB3 model                     | controller.npz  last CMA-ES distribution mean
+    best_model.zip      model-selection winner (SB3)       | best_model.npz  model-selection winner (CMA-ES)
+    episodes.csv        every training episode's return (SB3)
     generations.csv     best, mean, worst return and sigma per generation (CMA-ES)
     selection.csv       model-selection evaluations (fixed seeds)
     best_candidate.npz  best single candidate of any generation, on its generation's tracks (CMA-ES)

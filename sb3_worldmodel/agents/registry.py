@@ -17,6 +17,8 @@ from sb3_worldmodel.settings import load_settings
 
 ALGOS: tuple[str, ...] = ("cmaes", *SB3_ALGORITHMS)
 """Every algorithm name, CMA-ES first."""
+SB3_ALGOS: tuple[str, ...] = tuple(SB3_ALGORITHMS)
+"""The SB3 (and sb3-contrib) algorithms: the ones that also train on pixels."""
 TITLES: dict[str, str] = {"cmaes": "CMA-ES", **{name: algo.title for name, algo in SB3_ALGORITHMS.items()}}
 """Names in tables and figures."""
 CONFIG_CLASSES: dict[str, type[AgentConfig]] = {

@@ -32,7 +32,7 @@ def train_agent(
     :param algo: an algorithm of :data:`~sb3_worldmodel.agents.registry.ALGOS`
     :param out_dir: the agent folder
     :param world_model: world-model checkpoint (observations [z, h]); exclusive with ``pixels``
-    :param pixels: the pixel baseline (2 stacked 64x64 grayscale frames); PPO and DDPG only
+    :param pixels: the pixel baseline (2 stacked 64x64 grayscale frames); SB3 algorithms only
     :param config: YAML file, dict or config object over the paper's defaults
     :param seed: run seed (model initialisation, training episodes)
     :param device: torch device of the networks and world model ("auto": CUDA when available)

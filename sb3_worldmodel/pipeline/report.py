@@ -63,13 +63,16 @@ def _cell(result: dict[str, Any] | None) -> str:
 
 
 def table_one(run_dir: Path) -> list[list[str]]:
-    """Rows of Table I: agent, then for each column our result and the paper's."""
+    """Rows of Table I: agent, then for each column our result and the paper's. The paper's three agents always
+    have a row; the other algorithms only where this run evaluated them."""
     rows = []
     for algo in ALGOS:
+        results = [read_eval(run_dir / "agents" / agent_folder(algo, column)) for column in COLUMNS]
+        if algo not in PAPER_TABLE and all(result is None for result in results):
+            continue
         cells = [ALGO_NAMES[algo]]
-        for index, column in enumerate(COLUMNS):
-            paper = PAPER_TABLE[algo][index] if algo in PAPER_TABLE else "-"
-            cells += [_cell(read_eval(run_dir / "agents" / agent_folder(algo, column))), paper]
+        for index, result in enumerate(results):
+            cells += [_cell(result), PAPER_TABLE[algo][index] if algo in PAPER_TABLE else "-"]
         rows.append(cells)
     return rows
 
@@ -240,7 +243,7 @@ def write_report(run_dir: str | os.PathLike) -> Path:
     ]
     for title, name, draw in (
         ("CMA-ES best and mean return per generation (Fig. 4)", "fig4_cmaes.png", _figure_cmaes),
-        ("DDPG and PPO training returns, rolling 100 average (Fig. 5)", "fig5_training.png", _figure_training),
+        ("SB3 agents' training returns, rolling 100 average (Fig. 5)", "fig5_training.png", _figure_training),
         ("Per-episode returns of each agent's evaluation", "returns_histograms.png", _figure_returns),
     ):
         if draw(run_dir, figures / name):
