@@ -37,7 +37,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_yaml_configs_are_the_paper_defaults():
-    for algo in ("cmaes", "ppo", "ddpg"):
+    for algo in ("cmaes", "ppo", "ddpg", "sac", "tqc"):
         config = load_config(algo, TRAIN_DIR / f"{algo}.yaml")
         assert config == load_config(algo)
     ppo = load_config("ppo")
