@@ -36,6 +36,76 @@ def atomic_write(path: str | os.PathLike, write) -> None:
         raise
 
 
+def not_a_file(path: str | os.PathLike) -> str | None:
+    """None when ``path`` is a file, else why not: "no such file" or "is a folder, not a file"."""
+    path = Path(path)
+    if path.is_file():
+        return None
+    return "is a folder, not a file" if path.is_dir() else "no such file"
+
+
+def not_a_dir(path: str | os.PathLike) -> str | None:
+    """None when ``path`` is a folder, else why not: "no such folder" or "is a file, not a folder"."""
+    path = Path(path)
+    if path.is_dir():
+        return None
+    return "is a file, not a folder" if path.exists() else "no such folder"
+
+
+def _nearest_existing(path: Path) -> Path:
+    for parent in [path, *path.parents]:
+        if parent.exists():
+            return parent
+    return Path(".")
+
+
+def _check_parent(path: Path, label: str) -> None:
+    existing = _nearest_existing(path.parent)
+    if not existing.is_dir():
+        raise UserError(f"{label}: '{existing}' is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"{label}: folder '{existing}' is not writable")
+
+
+def check_output_file(path: str | os.PathLike, label: str) -> Path:
+    """
+    Check, before any work starts, that a file can be written at ``path`` (it is not a folder, no parent is
+    a file, the nearest existing folder is writable).
+
+    :param label: how the message names it, e.g. ``"--out 'vae.pt'"``
+    :raises UserError: one line naming the path and the problem
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{label}: is a folder, expected a file path")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UserError(f"{label}: exists and is not writable")
+    _check_parent(path, label)
+    return path
+
+
+def check_output_dir(path: str | os.PathLike, label: str) -> Path:
+    """
+    Check, before any work starts, that ``path`` is a folder that can be created or written into.
+
+    :raises UserError: one line naming the path and the problem
+    """
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise UserError(f"{label}: exists and is not a folder")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise UserError(f"{label}: folder is not writable")
+        return path
+    _check_parent(path, label)
+    return path
+
+
+def is_writable_dir(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a folder this process can create files in."""
+    return Path(path).is_dir() and os.access(path, os.W_OK | os.X_OK)
+
+
 def file_sha256(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes."""
     digest = hashlib.sha256()
@@ -54,8 +124,8 @@ def read_yaml(path: str | os.PathLike) -> dict[str, Any]:
     import yaml
 
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"config '{path}': no such file")
+    if reason := not_a_file(path):
+        raise UserError(f"config '{path}': {reason}")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:

@@ -11,7 +11,7 @@ import torch
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
 from sb3_worldmodel import CheckpointError, ConvVAE, Preprocessing, WorldModel, gmm_nll, init_world_model, vae_loss
-from sb3_worldmodel.models.checkpoint import FORMAT_VERSION, save_checkpoint
+from sb3_worldmodel.models.checkpoint import FORMAT_VERSION, HASH_KEY, content_sha256, save_checkpoint
 from sb3_worldmodel.models.mdrnn import MDRNN, mdrnn_loss
 from sb3_worldmodel.models.vae import frames_to_tensor
 
@@ -165,6 +165,7 @@ def _shape_mismatch(path) -> None:
     init_world_model().save(path)
     content = torch.load(path, weights_only=True)
     content["config"]["hidden_size"] = 128
+    content[HASH_KEY] = content_sha256(content)  # a consistent file whose weights do not fit its config
     torch.save(content, path)
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, not_a_file
 
 
 def squash_actions(raw: np.ndarray) -> np.ndarray:
@@ -98,8 +98,8 @@ class LinearController:
         :raises UserError: missing or unreadable file
         """
         path = Path(path)
-        if not path.is_file():
-            raise UserError(f"controller '{path}': no such file")
+        if reason := not_a_file(path):
+            raise UserError(f"controller '{path}': {reason}")
         try:
             with np.load(path) as data:
                 return cls(data["weight"], data["bias"])

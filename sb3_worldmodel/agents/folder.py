@@ -35,7 +35,7 @@ from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import ALGOS, MODEL_FILES, load_policy
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write, file_sha256
+from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
 
 OBS_WORLD_MODEL = "world_model"
@@ -67,8 +67,8 @@ def read_agent_info(agent_dir: str | os.PathLike) -> dict[str, Any]:
     """
     agent_dir = Path(agent_dir)
     label = f"agent folder '{agent_dir}'"
-    if not agent_dir.is_dir():
-        raise UserError(f"{label}: no such folder")
+    if reason := not_a_dir(agent_dir):
+        raise UserError(f"{label}: {reason}")
     path = agent_dir / AGENT_FILE
     if not path.is_file():
         raise UserError(f"{label}: no {AGENT_FILE} (not an agent folder written by `sb3-wm train`)")

@@ -30,7 +30,7 @@ import numpy as np
 
 from sb3_worldmodel.data.preprocessing import Preprocessing
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, not_a_dir
 
 DATA_FORMAT = "sb3-worldmodel-rollouts"
 DATA_FORMAT_VERSION = 1
@@ -165,8 +165,8 @@ def read_meta(data_dir: str | os.PathLike) -> dict[str, Any]:
     :raises UserError: the folder is missing or is not a rollout folder
     """
     data_dir = Path(data_dir)
-    if not data_dir.is_dir():
-        raise UserError(f"data folder '{data_dir}': no such folder")
+    if reason := not_a_dir(data_dir):
+        raise UserError(f"data folder '{data_dir}': {reason}")
     path = data_dir / META_FILE
     if not path.is_file():
         raise UserError(
