@@ -34,6 +34,7 @@ from sb3_worldmodel.data import (
     split_rollouts,
 )
 from sb3_worldmodel.data.preprocessing import Preprocessing
+from sb3_worldmodel.data.rollouts import SkipLog
 from sb3_worldmodel.envs import make_car_racing
 
 STEPS = 50
@@ -116,10 +117,12 @@ def test_truncated_file_is_skipped_with_its_name(rollout_dir, tmp_path):
     shutil.copytree(rollout_dir, data)
     broken = data / rollout_name(1)
     broken.write_bytes(broken.read_bytes()[: broken.stat().st_size // 2])
-    refs, _ = open_rollout_dirs(data)  # lengths from the manifest: found out when loading
-    dataset = FrameDataset(refs, batch_size=16, chunk_rollouts=2)
+    skip_log = SkipLog()
     with pytest.warns(CorruptRolloutWarning, match=broken.name):
-        frames = sum(len(batch) for batch in dataset.batches(0))
+        refs, _ = open_rollout_dirs(data, skip_log)  # every file's array headers are read on opening
+    assert broken not in [ref.path for ref in refs]
+    dataset = FrameDataset(refs, batch_size=16, chunk_rollouts=2, skip_log=skip_log)
+    frames = sum(len(batch) for batch in dataset.batches(0))
     assert frames == 2 * (STEPS + 1)
     assert len(dataset.skip_log) == 1 and broken.name in dataset.skip_log.summary()
     # Collecting again replaces it.

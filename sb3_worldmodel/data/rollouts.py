@@ -37,6 +37,9 @@ DATA_FORMAT_VERSION = 1
 META_FILE = "meta.json"
 MANIFEST_FILE = "manifest.jsonl"
 ROLLOUT_GLOB = "rollout_*.npz"
+ACTION_DIM = 3
+"""CarRacing-v3's continuous actions: steer, gas, brake."""
+ROLLOUT_KEYS = ("frames", "actions", "rewards", "terminated", "truncated", "seed")
 BROWNIAN_SIGMA = math.sqrt(1 / 50)
 """Step standard deviation of the paper's Brownian random agent (variance 1/50, as in ctallec/world-models)."""
 
@@ -122,14 +125,18 @@ class Rollout:
         )
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> Rollout:
+    def load(cls, path: str | os.PathLike, image_size: int | None = None) -> Rollout:
         """
-        Read a rollout file and check its arrays.
+        Read a rollout file and check its arrays (see :func:`schema_problem`).
 
-        :raises CorruptRolloutError: the file is truncated, corrupt or not a rollout
+        :param image_size: the side the frames must have (None: any square size)
+        :raises CorruptRolloutError: the file is truncated, corrupt or not a rollout of this format
         """
-        arrays = _load_npz(path, ("frames", "actions", "rewards", "terminated", "truncated", "seed"))
-        rollout = cls(
+        arrays = _load_npz(path, ROLLOUT_KEYS)
+        problem = schema_problem({key: (value.shape, value.dtype) for key, value in arrays.items()}, image_size)
+        if problem:
+            raise CorruptRolloutError(f"{path}: {problem}")
+        return cls(
             frames=arrays["frames"],
             actions=arrays["actions"],
             rewards=arrays["rewards"],
@@ -137,16 +144,76 @@ class Rollout:
             truncated=arrays["truncated"],
             seed=int(arrays["seed"]),
         )
-        t = rollout.length
-        if not (
-            rollout.frames.dtype == np.uint8
-            and rollout.frames.ndim == 4
-            and len(rollout.frames) == t + 1
-            and rollout.actions.ndim == 2
-            and rollout.rewards.shape == rollout.terminated.shape == rollout.truncated.shape == (t,)
-        ):
-            raise CorruptRolloutError(f"{path}: arrays of unexpected shapes or types")
-        return rollout
+
+
+def schema_problem(arrays: dict[str, tuple[tuple[int, ...], np.dtype]], image_size: int | None = None) -> str | None:
+    """
+    What is wrong with a rollout's arrays, given their (shape, dtype), or None: frames uint8 (T+1, S, S, 3),
+    actions float32 (T, 3), rewards float32 (T,), terminated and truncated bool (T,), seed an integer scalar.
+
+    :param image_size: S (None: any)
+    """
+    missing = [key for key in ROLLOUT_KEYS if key not in arrays]
+    if missing:
+        return f"no {', '.join(missing)} array"
+
+    def describe(key: str) -> str:
+        shape, dtype = arrays[key]
+        return f"{key} {np.dtype(dtype)} {tuple(shape)}"
+
+    (frames_shape, frames_dtype), (actions_shape, actions_dtype) = arrays["frames"], arrays["actions"]
+    if len(actions_shape) != 2 or actions_shape[1] != ACTION_DIM or np.dtype(actions_dtype) != np.float32:
+        return f"{describe('actions')}, expected float32 (T, {ACTION_DIM})"
+    t = actions_shape[0]
+    side = image_size if image_size is not None else (frames_shape[1] if len(frames_shape) == 4 else -1)
+    expected_frames = (t + 1, side, side, 3)
+    if tuple(frames_shape) != expected_frames or np.dtype(frames_dtype) != np.uint8:
+        return f"{describe('frames')}, expected uint8 {expected_frames}"
+    for key, dtype in (("rewards", np.float32), ("terminated", np.bool_), ("truncated", np.bool_)):
+        shape, actual = arrays[key]
+        if tuple(shape) != (t,) or np.dtype(actual) != dtype:
+            return f"{describe(key)}, expected {np.dtype(dtype)} ({t},)"
+    shape, dtype = arrays["seed"]
+    if tuple(shape) != () or np.dtype(dtype).kind not in "iu":
+        return f"{describe('seed')}, expected an integer scalar"
+    return None
+
+
+def npz_headers(path: str | os.PathLike) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """
+    The (shape, dtype) of every array of an ``.npz`` file, read from the array headers alone (cheap).
+
+    :raises CorruptRolloutError: the file is not a readable ``.npz``
+    """
+    headers = {}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for name in archive.namelist():
+                if not name.endswith(".npy"):
+                    continue
+                with archive.open(name) as member:
+                    major, _ = np.lib.format.read_magic(member)
+                    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read(member)
+                headers[name[: -len(".npy")]] = (shape, dtype)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CorruptRolloutError(f"{path}: unreadable ({reason})") from exc
+    return headers
+
+
+def check_rollout_file(path: str | os.PathLike, image_size: int | None = None) -> int:
+    """
+    Check a rollout file's arrays from their headers (shapes, dtypes, lengths) without reading them.
+
+    :return: its number of steps T
+    :raises CorruptRolloutError: unreadable, or arrays of the wrong shapes or types (the message says which)
+    """
+    headers = npz_headers(path)
+    problem = schema_problem(headers, image_size)
+    if problem:
+        raise CorruptRolloutError(f"{path}: {problem}")
+    return int(headers["actions"][0][0])
 
 
 def _load_npz(path: str | os.PathLike, keys: Sequence[str]) -> dict[str, np.ndarray]:
@@ -286,18 +353,15 @@ def open_rollout_dirs(
                 f"data folder '{data_dir}': preprocessing {meta['preprocessing']} differs from the other "
                 f"folders' {preprocessing}"
             )
-        manifest = read_manifest(data_dir)
         paths = sorted(data_dir.glob(ROLLOUT_GLOB))
         found = 0
+        image_size = meta["preprocessing"].get("image_size") if isinstance(meta.get("preprocessing"), dict) else None
         for path in paths:
-            entry = manifest.get(path.name)
-            length = entry.get("length") if entry else None
-            if not isinstance(length, int):
-                try:
-                    length = len(_load_npz(path, ("actions",))["actions"])
-                except CorruptRolloutError as exc:
-                    skip_log.skip(path, str(exc))
-                    continue
+            try:
+                length = check_rollout_file(path, image_size)
+            except CorruptRolloutError as exc:
+                skip_log.skip(path, str(exc))
+                continue
             refs.append(RolloutRef(path, length))
             found += 1
         if not found:
