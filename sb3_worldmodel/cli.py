@@ -19,7 +19,7 @@ from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.data.rollouts import RolloutWorkerError
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_folder
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, check_output_file
 from sb3_worldmodel.models.world_model import WorldModel, init_world_model
 from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
 from sb3_worldmodel.pipeline.config import PRESETS
@@ -64,6 +64,7 @@ def _default(source: Any, name: str) -> Any:
 
 # --- init-wm ---------------------------------------------------------------------------------------------------
 def _init_wm(args: argparse.Namespace) -> None:
+    check_output_file(args.out, f"--out '{args.out}'")
     init_world_model(args.seed).save(args.out)
     print(f"wrote an untrained world model to {args.out}")
 
@@ -99,6 +100,8 @@ def _bench(args: argparse.Namespace) -> None:
     unknown = sorted(set(args.sections or []) - set(SECTIONS))
     if unknown:
         raise UserError(f"--sections: unknown section(s) {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
+    if args.out:
+        check_output_file(args.out, f"--out '{args.out}'")
     markdown = run_bench(args.sections, quick=args.quick).to_markdown()
     print(markdown)
     if args.out:
@@ -544,7 +547,7 @@ def _register_train_mdrnn(subparsers) -> None:
     parser = _add(
         subparsers,
         "train-mdrnn",
-        "Train the MDN-RNN on VAE-encoded rollouts (encodings cached beside the data) and write the world model "
+        "Train the MDN-RNN on VAE-encoded rollouts (encodings cached, see --cache-dir) and write the world model "
         "(VAE + MDRNN) that WorldModelObsWrapper loads; rerun the same command to resume.",
         _train_mdrnn,
     )
@@ -582,6 +585,11 @@ def _register_train_mdrnn(subparsers) -> None:
     )
     parser.add_argument(
         "--max-grad-norm", type=_positive_float, metavar="G", help="clip the gradient norm to G; None: no clipping"
+    )
+    parser.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="where the VAE encodings are cached; None: beside each data folder when writable, else beside --out",
     )
 
 
@@ -669,6 +677,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         args.handler(args)
     except UserError as exc:
         print(f"sb3-wm {args.command}: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as exc:  # a file system refusal the checks before the work could not foresee (disk full, ...)
+        where = f"'{exc.filename}': " if exc.filename else ""
+        print(f"sb3-wm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
         print(f"sb3-wm {args.command}: interrupted; run the same command again to resume", file=sys.stderr)

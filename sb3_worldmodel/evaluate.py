@@ -8,9 +8,10 @@ model selection and collection (see :mod:`sb3_worldmodel.agents.folder`).
 
 from __future__ import annotations
 
+import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,9 +25,10 @@ from sb3_worldmodel.agents.episodes import (
     make_runner,
     run_episode,
 )
-from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent, resolve_world_model
+from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent, read_agent_info, resolve_world_model
+from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import file_sha256, write_json
+from sb3_worldmodel.files import atomic_write, check_output_dir, check_output_file, file_sha256, write_json
 from sb3_worldmodel.parallel.backend import BackendConfig, default_workers
 
 
@@ -92,6 +94,8 @@ def evaluate_agent(
     which: str = "best",
     max_episode_steps: int | None = None,
     backend: BackendConfig | None = None,
+    known: dict[int, tuple[float, int]] | None = None,
+    on_episode: Callable[[int, float, int], None] | None = None,
 ) -> EvalResult:
     """
     Returns of an agent over fixed seeds. Serial and parallel runs give identical returns.
@@ -106,6 +110,8 @@ def evaluate_agent(
     :param max_episode_steps: cut episodes after this many steps (None: CarRacing's 1000)
     :param backend: where the episodes run (None: local processes); with Ray, ``workers`` None is one actor
         per cluster CPU (at most one per episode)
+    :param known: (return, length) of seeds already played (a resumed evaluation): not played again
+    :param on_episode: called with (seed, return, length) the moment each episode ends
     """
     seeds = evaluation_seeds(episodes, seed) if seeds is None else [int(s) for s in seeds]
     if not seeds:
@@ -121,9 +127,17 @@ def evaluate_agent(
             raise ValueError("evaluate_agent: an in-memory agent evaluates in-process only; pass workers=0")
         source = AgentSpec(str(agent.agent_dir), agent.which, max_episode_steps=max_episode_steps)
     start = time.perf_counter()
-    with make_runner(source, workers, max_episode_steps, backend, max_workers=len(seeds)) as runner:
-        returns, lengths = runner.run(seeds, deterministic)
-        workers = runner.workers
+    results = {seed: known[seed] for seed in seeds if known and seed in known}
+    todo = [seed for seed in seeds if seed not in results]
+    if todo:
+        with make_runner(source, workers, max_episode_steps, backend, max_workers=len(todo)) as runner:
+            for episode_seed, episode_return, length in runner.run_each(todo, deterministic):
+                results[episode_seed] = (episode_return, length)
+                if on_episode is not None:
+                    on_episode(episode_seed, episode_return, length)
+            workers = runner.workers
+    returns = np.array([results[seed][0] for seed in seeds], dtype=np.float64)
+    lengths = np.array([results[seed][1] for seed in seeds], dtype=np.int64)
     extra = {
         "agent_dir": None if agent.agent_dir is None else str(agent.agent_dir),
         "algo": agent.algo,
@@ -134,6 +148,7 @@ def evaluate_agent(
         "workers": workers,
         "backend": backend.name,
         "seconds": round(time.perf_counter() - start, 3),
+        "resumed_episodes": len(seeds) - len(todo),
     }
     return EvalResult(seeds, returns.tolist(), lengths.tolist(), deterministic, extra)
 
@@ -206,21 +221,93 @@ def evaluate_folder(
     seeds = evaluation_seeds(episodes, seed)
     if video_episodes < 0:
         raise UserError(f"--video-episodes must be >= 0, got {video_episodes}")
+    read_agent_info(agent_dir)  # the agent folder first: its errors name it
+    out_path = Path(out) if out is not None else Path(agent_dir) / "eval.json"
+    check_output_file(out_path, f"--out '{out_path}'")
+    if video_dir is not None and video_episodes:
+        check_output_dir(video_dir, f"--video '{video_dir}'")
     agent = load_agent(agent_dir, which)
-    result = evaluate_agent(
-        agent,
-        seeds=seeds,
-        workers=workers,
-        deterministic=deterministic,
-        max_episode_steps=max_episode_steps,
-        backend=backend,
-    )
+    identity = {
+        "agent_dir": str(Path(agent_dir).resolve()),
+        "which": which,
+        "model_sha256": file_sha256(Path(agent_dir) / MODEL_FILES[agent.algo][which]),
+        "deterministic": deterministic,
+        "max_episode_steps": max_episode_steps,
+    }
+    progress = EvalProgress(progress_path(out_path), identity)
+    try:
+        result = evaluate_agent(
+            agent,
+            seeds=seeds,
+            workers=workers,
+            deterministic=deterministic,
+            max_episode_steps=max_episode_steps,
+            backend=backend,
+            known=progress.read(),
+            on_episode=progress.add,
+        )
+    finally:
+        progress.close()
     if agent.world_model is not None:
         wm_path = resolve_world_model(agent.info, Path(agent_dir), check_hash=False)
         result.extra["world_model"] = {"path": str(wm_path), "sha256": file_sha256(wm_path)}
     if video_dir is not None and video_episodes:
         videos = record_videos(agent, seeds[:video_episodes], video_dir, deterministic, max_episode_steps)
         result.extra["videos"] = [str(p) for p in videos]
-    out_path = Path(out) if out is not None else Path(agent_dir) / "eval.json"
     write_json(out_path, result.to_dict())
+    progress.path.unlink(missing_ok=True)
     return result, out_path
+
+
+def progress_path(out: Path) -> Path:
+    """The per-episode progress file of an evaluation writing ``out``: ``eval.json`` -> ``eval.progress.jsonl``."""
+    stem = out.name[: -len(out.suffix)] if out.suffix else out.name
+    return out.with_name(f"{stem}.progress.jsonl")
+
+
+class EvalProgress:
+    """
+    Every finished episode of an evaluation, one JSON line each, appended the moment it ends: a killed
+    ``sb3-wm evaluate`` rerun with the same settings plays only the episodes that are missing.
+
+    The first line records what is evaluated (agent folder, model file's sha256, deterministic, episode cut);
+    a file from another evaluation is started afresh. Lines cut short by a kill are ignored.
+    """
+
+    def __init__(self, path: Path, identity: dict[str, Any]) -> None:
+        self.path, self.identity = path, identity
+        self._file = None
+
+    def read(self) -> dict[int, tuple[float, int]]:
+        known: dict[int, tuple[float, int]] = {}
+        lines = self.path.read_text().splitlines() if self.path.is_file() else []
+        try:
+            header = json.loads(lines[0]) if lines else None
+        except ValueError:
+            header = None
+        if header == {"evaluation": self.identity}:
+            for line in lines[1:]:
+                try:
+                    entry = json.loads(line)
+                    known[int(entry["seed"])] = (float(entry["return"]), int(entry["length"]))
+                except (ValueError, KeyError, TypeError):
+                    continue
+        entries = [{"evaluation": self.identity}]
+        entries += [{"seed": seed, "return": r, "length": n} for seed, (r, n) in sorted(known.items())]
+        text = "".join(json.dumps(entry) + "\n" for entry in entries)  # the complete lines only, atomically
+        atomic_write(self.path, lambda tmp: Path(tmp).write_text(text))
+        self._file = open(self.path, "a")  # noqa: SIM115  (kept open for the appends, closed by close())
+        return known
+
+    def add(self, seed: int, episode_return: float, length: int) -> None:
+        self._write({"seed": seed, "return": episode_return, "length": length})
+
+    def _write(self, entry: dict[str, Any]) -> None:
+        self._file.write(json.dumps(entry) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None

@@ -140,6 +140,8 @@ class Runner(Protocol):
         self, seeds: Sequence[int], deterministic: bool = True, params: Sequence[np.ndarray] | None = None
     ) -> tuple[np.ndarray, np.ndarray]: ...
 
+    def run_each(self, seeds: Sequence[int], deterministic: bool = True) -> Iterator[tuple[int, float, int]]: ...
+
     def close(self) -> None: ...
 
     def __enter__(self) -> Runner: ...
@@ -222,6 +224,31 @@ class EpisodeRunner:
             with like_a_worker():
                 results = [_episode(self._agent, self._env, task) for task in tasks]
         return stack_results(results, shape)
+
+    def run_each(self, seeds: Sequence[int], deterministic: bool = True) -> Iterator[tuple[int, float, int]]:
+        """The agent on every seed, one (seed, return, length) as each episode ends (in no fixed order)."""
+        tasks, _ = episode_tasks(seeds, deterministic)
+        if self._pool is None:
+            for task in tasks:
+                with like_a_worker():
+                    result = _episode(self._agent, self._env, task)
+                yield task[0], result[0], result[1]
+            return
+        from concurrent.futures import as_completed
+
+        futures = {self._pool.submit(_worker_episode, task): task[0] for task in tasks}
+        try:
+            for future in as_completed(futures):
+                try:
+                    episode_return, length = future.result()
+                except BrokenProcessPool as exc:
+                    raise RuntimeError(
+                        "an evaluation worker process died (see its error above); rerun with workers=0 to debug"
+                    ) from exc
+                yield futures[future], episode_return, length
+        finally:
+            for future in futures:
+                future.cancel()
 
     def close(self) -> None:
         if self._pool is not None:
@@ -322,6 +349,13 @@ class RayEpisodeRunner:
         for index, result in self.pool.imap_unordered(tasks, names):
             results[index] = result
         return stack_results(results, shape)
+
+    def run_each(self, seeds: Sequence[int], deterministic: bool = True) -> Iterator[tuple[int, float, int]]:
+        """The agent on every seed, one (seed, return, length) as each episode ends (in no fixed order)."""
+        tasks, _ = episode_tasks(seeds, deterministic)
+        names = [f"episode seed {seed}" for seed, _, _ in tasks]
+        for index, (episode_return, length) in self.pool.imap_unordered(tasks, names):
+            yield tasks[index][0], episode_return, length
 
     def close(self) -> None:
         if self.pool is not None:

@@ -247,9 +247,26 @@ def load_agent(
         hint = " (no model selection ran yet; use which='last')" if which == "best" else " (training never saved)"
         raise UserError(f"agent folder '{agent_dir}': {model_path.name} is missing{hint}")
     world_model = None
+    policy = load_policy(info["algo"], model_path, device)
     if info["obs"] == OBS_WORLD_MODEL:
-        world_model = load_world_model(resolve_world_model(info, agent_dir, check_hash), device)
-    return Agent(info, load_policy(info["algo"], model_path, device), world_model, agent_dir, which)
+        wm_path = resolve_world_model(info, agent_dir, check_hash)
+        world_model = load_world_model(wm_path, device)
+        _check_observation_size(agent_dir, model_path, policy, wm_path, world_model.config.obs_size)
+    return Agent(info, policy, world_model, agent_dir, which)
+
+
+def _check_observation_size(agent_dir: Path, model_path: Path, policy: Any, wm_path: Path, wm_obs: int) -> None:
+    """
+    :raises UserError: the policy reads observations of another size than its world model gives (the world-model
+        file was replaced by one of other sizes since training)
+    """
+    space = getattr(policy, "observation_space", None)
+    expected = getattr(policy, "obs_size", None) if space is None else int(np.prod(space.shape))
+    if expected is not None and expected != wm_obs:
+        raise UserError(
+            f"agent folder '{agent_dir}': {model_path.name} reads observations of size {expected}, its world model "
+            f"'{wm_path}' gives {wm_obs} (the world model changed size since training); restore it or retrain"
+        )
 
 
 def check_resume(out_dir: Path, algo: str, world_model: str | os.PathLike | None) -> dict[str, Any] | None:
@@ -263,6 +280,8 @@ def check_resume(out_dir: Path, algo: str, world_model: str | os.PathLike | None
             raise UserError(f"--out '{out_dir}': folder is not empty and holds no {AGENT_FILE}; choose another --out")
         return None
     info = read_agent_info(out_dir)
+    if info.get("status") != "done" and not _saved_anything(out_dir, info["algo"]):
+        return None  # a run that failed or was killed before its first checkpoint: start afresh, whatever it was
     obs = OBS_PIXELS if world_model is None else OBS_WORLD_MODEL
     if info["algo"] != algo or info["obs"] != obs:
         raise UserError(
@@ -275,6 +294,42 @@ def check_resume(out_dir: Path, algo: str, world_model: str | os.PathLike | None
             "choose another --out"
         )
     return info
+
+
+RESUME_FILES = ("es_state.pkl",)
+"""Files besides the model files that a run resumes from (CMA-ES's state)."""
+
+
+def _saved_anything(out_dir: Path, algo: str) -> bool:
+    names = [*MODEL_FILES[algo].values(), *RESUME_FILES]
+    return any((out_dir / name).is_file() for name in names)
+
+
+def mark_failed(out_dir: Path, error: BaseException, written_since: int | None) -> None:
+    """
+    Record in agent.json that this run stopped (``status`` "failed" or "interrupted", ``error`` its one line),
+    when this run wrote it (modified after ``written_since``, ns) and it still says "running".
+    """
+    path = out_dir / AGENT_FILE
+    try:
+        if not path.is_file() or path.stat().st_mtime_ns == written_since:
+            return
+        info = json.loads(path.read_text())
+        if not isinstance(info, dict) or info.get("status") != "running":
+            return
+        interrupted = isinstance(error, KeyboardInterrupt)
+        info["status"] = "interrupted" if interrupted else "failed"
+        info["error"] = (str(error).splitlines() or [type(error).__name__])[0][:500]
+        text = json.dumps(info, indent=2) + "\n"
+        atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    except (OSError, ValueError):
+        pass  # the original error matters more than this record
+
+
+def agent_file_mtime(out_dir: Path) -> int | None:
+    """agent.json's modification time (ns), None when there is none: see :func:`mark_failed`."""
+    path = Path(out_dir) / AGENT_FILE
+    return path.stat().st_mtime_ns if path.is_file() else None
 
 
 def train_env_seed(seed: int, num_timesteps: int = 0) -> int:

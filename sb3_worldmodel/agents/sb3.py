@@ -33,6 +33,7 @@ from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.files import atomic_write, write_json
+from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.wrappers import VecWorldModel, load_world_model
 
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
@@ -75,13 +76,11 @@ def train_sb3(
     world_model: str | os.PathLike | None,
     config: SB3AgentConfig,
     seed: int,
-    device: str,
+    device: str | torch.device,
     progress_bar: bool,
 ) -> Path:
-    from stable_baselines3.common.utils import get_device
-
     pixels = world_model is None
-    torch_device = get_device(device)
+    torch_device = resolve_device(device)
     previous = check_resume(out_dir, algo, world_model)
     model_path = out_dir / MODEL_FILES[algo]["last"]
     progress = (previous or {}).get("progress", {})

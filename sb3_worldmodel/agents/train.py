@@ -8,10 +8,14 @@ from typing import Any
 
 from sb3_worldmodel.agents.cmaes import train_cmaes
 from sb3_worldmodel.agents.configs import AgentConfig
+from sb3_worldmodel.agents.folder import agent_file_mtime, mark_failed
 from sb3_worldmodel.agents.registry import check_algo, load_config
 from sb3_worldmodel.agents.sb3 import train_sb3
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.files import check_output_dir, not_a_file
+from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.parallel.backend import BackendConfig
+from sb3_worldmodel.wrappers import load_world_model
 
 
 def train_agent(
@@ -46,13 +50,22 @@ def train_agent(
         raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
     if algo == "cmaes" and pixels:
         raise UserError("cmaes needs --wm: CMA-ES on pixels is not supported (the linear controller reads [z, h])")
-    if world_model is not None and not Path(world_model).is_file():
-        raise UserError(f"world-model checkpoint '{world_model}': no such file")
+    if world_model is not None and (reason := not_a_file(world_model)):
+        raise UserError(f"world-model checkpoint '{world_model}': {reason}")
     if seed < 0:
         raise UserError(f"seed must be >= 0, got {seed}")
+    check_output_dir(out_dir, f"--out '{out_dir}'")
     cfg = load_config(algo, config, **overrides)
-    if algo == "cmaes":
-        return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend)
-    if backend is not None and backend.name != "process":
+    if backend is not None and backend.name != "process" and algo != "cmaes":
         raise UserError(f"--backend {backend.name} is for cmaes, not {algo}")
-    return train_sb3(algo, Path(out_dir), world_model, cfg, seed, device, progress_bar)
+    torch_device = resolve_device(device)
+    if world_model is not None:
+        load_world_model(world_model)  # a bad file fails now, before the agent folder is written
+    before = agent_file_mtime(Path(out_dir))
+    try:
+        if algo == "cmaes":
+            return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend)
+        return train_sb3(algo, Path(out_dir), world_model, cfg, seed, torch_device, progress_bar)
+    except BaseException as exc:
+        mark_failed(Path(out_dir), exc, before)
+        raise

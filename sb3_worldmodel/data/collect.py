@@ -47,7 +47,7 @@ from sb3_worldmodel.data.rollouts import (
 )
 from sb3_worldmodel.envs.factory import make_car_racing
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, check_output_dir
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
 
 PolicyLoader = Callable[[str], Any]
@@ -445,9 +445,7 @@ def collect_rollouts(config: CollectConfig, load_policy: PolicyLoader | None = N
     on_ray = config.backend is not None and config.backend.name == "ray"
     if on_ray:
         import sb3_worldmodel.parallel.ray  # noqa: F401  (fails now, with the install hint, if Ray is missing)
-    folder = Path(config.out)
-    if folder.exists() and not folder.is_dir():
-        raise UserError(f"--out '{folder}': exists and is not a folder")
+    folder = check_output_dir(config.out, f"--out '{config.out}'")
     folder.mkdir(parents=True, exist_ok=True)
     meta = _collection_meta(config, policy, noise)
     with _folder_lock(folder):

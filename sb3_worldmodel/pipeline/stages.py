@@ -22,7 +22,7 @@ from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_folder
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, check_output_dir
 from sb3_worldmodel.models.world_model import init_world_model
 from sb3_worldmodel.pipeline.config import PipelineConfig, load_pipeline_config, read_experiments
 from sb3_worldmodel.pipeline.report import agent_folder, write_report
@@ -263,4 +263,5 @@ def run_pipeline(
 ) -> Path:
     """``sb3-wm pipeline``: run (or resume) a preset into ``out`` (default runs/PRESET); return the report path."""
     config = load_pipeline_config(preset, config_file, experiments)
-    return Pipeline(config, out or Path("runs") / preset, progress).run()
+    out = check_output_dir(out or Path("runs") / preset, f"--out '{out or Path('runs') / preset}'")
+    return Pipeline(config, out, progress).run()

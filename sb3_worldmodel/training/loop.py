@@ -284,9 +284,12 @@ class EpochLoop:
 
             tqdm.write(text)
 
-    @torch.no_grad()
     def evaluate(self, dataset: BatchSource) -> dict[str, float]:
-        """Mean losses over a dataset, with the same z samples every epoch."""
+        """Mean losses over a dataset, with the same z samples every epoch (NaN when it yields nothing)."""
+        return self._evaluate(dataset)[0]
+
+    @torch.no_grad()
+    def _evaluate(self, dataset: BatchSource) -> tuple[dict[str, float], int]:
         self.model.eval()
         generator = torch.Generator(device=self.device).manual_seed(self.seed)
         names = ("loss", *self.loss_names)
@@ -297,8 +300,8 @@ class EpochLoop:
             totals += np.array([loss.item() for loss in losses]) * n
             count += n
         if count == 0:
-            return dict.fromkeys(names, math.nan)
-        return dict(zip(names, (totals / count).tolist(), strict=True))
+            return dict.fromkeys(names, math.nan), 0
+        return dict(zip(names, (totals / count).tolist(), strict=True)), count
 
     def _train_epoch(self, dataset: BatchSource, epoch: int, epochs: int, done: int) -> tuple[np.ndarray, int]:
         from tqdm.auto import tqdm
@@ -342,6 +345,7 @@ class EpochLoop:
         progress: Progress,
         provenance: dict[str, Any],
         no_data: Callable[[], str],
+        no_val: Callable[[], str] | None = None,
     ) -> Progress:
         """
         Train epochs ``progress.done + 1 .. epochs``.
@@ -349,6 +353,7 @@ class EpochLoop:
         :param has_val: whether ``val_set`` holds anything (else the best epoch is by training loss)
         :param provenance: recorded in every checkpoint, with the epoch and history added
         :param no_data: the error message when an epoch had no readable training batch
+        :param no_val: the error message when ``has_val`` but the validation pass read nothing (its files skipped)
         :raises NonFiniteLossError: a NaN or infinite loss (the last good checkpoint stays)
         """
         scalars = ScalarLog(self.files.tensorboard if self.tensorboard else None, purge_step=progress.done + 1)
@@ -361,7 +366,14 @@ class EpochLoop:
                 if count == 0:
                     raise UserError(no_data())
                 seconds = time.perf_counter() - started
-                val = self.evaluate(val_set)
+                val, val_count = self._evaluate(val_set)
+                if has_val and val_count == 0:
+                    raise UserError(
+                        no_val()
+                        if no_val is not None
+                        else "--val-fraction: the validation split is empty (its rollout files were skipped); "
+                        "add rollouts or use --val-fraction 0"
+                    )
                 check_finite(
                     val["loss"] if has_val else 0.0, "validation", epoch, 0, None, self.files, progress.done, self.hint
                 )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from sb3_worldmodel.data.rollouts import (
     split_rollouts,
 )
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import file_sha256
+from sb3_worldmodel.files import check_output_dir, check_output_file, file_sha256, is_writable_dir
 from sb3_worldmodel.models.checkpoint import load_checkpoint, save_checkpoint
 from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.models.mdrnn import MDRNN, MDRNNLoss, mdrnn_loss
@@ -68,15 +69,44 @@ class MDRNNTrainConfig(TrainConfig):
     """Rollouts' latent series loaded and shuffled together (about 0.26 MB per 1000-step rollout)."""
     encode_batch_size: Positive[int] = 250
     """Frames per VAE forward pass when encoding the rollouts."""
+    cache_dir: str | None = None
+    """Where the latent series are cached (``latents-<VAE hash>/<data folder name>/``); None: beside each data
+    folder when it is writable, else beside ``out``."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         validate(self, "train-mdrnn")
 
 
-def latent_cache_dir(data_dir: str | os.PathLike, vae_sha256: str) -> Path:
-    """Where the latent series of a rollout folder encoded by a VAE (named by its file's hash) are cached."""
-    return Path(data_dir) / f"latents-{vae_sha256[:16]}"
+def latent_cache_dir(data_dir: str | os.PathLike, vae_sha256: str, cache_root: str | os.PathLike | None = None) -> Path:
+    """
+    Where the latent series of a rollout folder encoded by a VAE (named by its file's hash) are cached.
+
+    :param cache_root: None: ``DATA/latents-<hash>/``; else ``cache_root/latents-<hash>/<data folder name>-<8 hex>/``
+        (the hex digits tell apart data folders of the same name)
+    """
+    name = f"latents-{vae_sha256[:16]}"
+    if cache_root is None:
+        return Path(data_dir) / name
+    import hashlib
+
+    resolved = Path(data_dir).resolve()
+    tag = hashlib.sha256(str(resolved).encode()).hexdigest()[:8]
+    return Path(cache_root) / name / f"{resolved.name}-{tag}"
+
+
+def cache_roots(data_dirs: list[str], cache_dir: str | None, out: str | os.PathLike) -> dict[Path, Path | None]:
+    """
+    The cache root of each data folder: ``cache_dir`` when given; else None (beside the data) for a writable
+    data folder, and the folder of ``out`` for a read-only one.
+
+    :raises UserError: ``cache_dir`` cannot be written
+    """
+    if cache_dir is not None:
+        check_output_dir(cache_dir, f"--cache-dir '{cache_dir}'")
+        return {Path(d): Path(cache_dir) for d in data_dirs}
+    beside_out = Path(out).parent
+    return {Path(d): None if is_writable_dir(d) else beside_out for d in data_dirs}
 
 
 def _series_fresh(path: Path, source: Path) -> bool:
@@ -100,6 +130,7 @@ def encode_rollouts(
     batch_size: int = 250,
     skip_log: SkipLog | None = None,
     progress: bool = True,
+    cache_roots: dict[Path, Path | None] | None = None,
 ) -> dict[Path, RolloutRef]:
     """
     Encode every rollout once into its (mu, logvar) series, cached in ``latents-<VAE hash>/`` beside it.
@@ -113,6 +144,7 @@ def encode_rollouts(
     :param device: torch device of ``vae``
     :param batch_size: frames per forward pass
     :param skip_log: where unreadable rollout files are reported (they are left out)
+    :param cache_roots: the cache root of each data folder (see :func:`cache_roots`; missing: beside the data)
     :return: the series file of each readable rollout, by rollout path
     """
     from tqdm.auto import tqdm
@@ -121,7 +153,8 @@ def encode_rollouts(
     series: dict[Path, RolloutRef] = {}
     todo = []
     for ref in refs:
-        target = latent_cache_dir(ref.path.parent, vae_sha256) / ref.path.name
+        root = (cache_roots or {}).get(ref.path.parent)
+        target = latent_cache_dir(ref.path.parent, vae_sha256, root) / ref.path.name
         if _series_fresh(target, ref.path):
             series[ref.path] = RolloutRef(target, ref.length)
         else:
@@ -209,6 +242,8 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     :raises NonFiniteLossError: a NaN or infinite loss (the last good checkpoint stays)
     """
     device = resolve_device(config.device)
+    check_output_file(config.out, f"--out '{config.out}'")
+    roots = cache_roots(list(config.data), config.cache_dir, config.out)
     skip_log = SkipLog()
     refs, preprocessing = open_rollout_dirs(config.data, skip_log)
     vae, vae_content = load_vae(config.vae, device)
@@ -222,7 +257,7 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     train_refs, val_refs = split_rollouts(refs, config.val_fraction, config.seed)
     files = TrainingFiles.beside(config.out)
 
-    series = encode_rollouts(refs, vae, vae_sha, device, config.encode_batch_size, skip_log, config.progress)
+    series = encode_rollouts(refs, vae, vae_sha, device, config.encode_batch_size, skip_log, config.progress, roots)
     train_series = [series[ref.path] for ref in train_refs if ref.path in series]
     val_series = [series[ref.path] for ref in val_refs if ref.path in series]
     action_dim = _action_dim(train_series + val_series)
@@ -327,8 +362,21 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     def no_data() -> str:
         return f"--data: no readable training sequences ({skip_log.summary() or 'too short'})"
 
-    has_val = val_set.num_sequences() > 0
-    progress = loop.run(train_set, val_set, has_val, config.epochs, progress, provenance, no_data)
+    def no_val() -> str:
+        return (
+            f"--val-fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
+            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use --val-fraction 0"
+        )
+
+    has_val = bool(val_refs)
+    if val_series and val_set.num_sequences() == 0:
+        warnings.warn(
+            f"--seq-len {config.seq_len}: every validation rollout is shorter; the best epoch is chosen by training "
+            "loss (use a smaller --seq-len, or --val-fraction 0)",
+            stacklevel=2,
+        )
+        has_val = False
+    progress = loop.run(train_set, val_set, has_val, config.epochs, progress, provenance, no_data, no_val)
     if skip_log.summary():
         loop.say(f"train-mdrnn: {skip_log.summary()}")
     return TrainResult(

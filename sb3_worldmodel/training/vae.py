@@ -14,7 +14,7 @@ import torch
 from sb3_worldmodel.data.datasets import FrameDataset
 from sb3_worldmodel.data.rollouts import CorruptRolloutError, Rollout, SkipLog, open_rollout_dirs, split_rollouts
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, check_output_file
 from sb3_worldmodel.models.checkpoint import save_checkpoint
 from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor, load_vae, vae_loss
@@ -111,6 +111,7 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
     :raises NonFiniteLossError: a NaN or infinite loss (the last good checkpoint stays)
     """
     device = resolve_device(config.device)
+    check_output_file(config.out, f"--out '{config.out}'")
     skip_log = SkipLog()
     refs, preprocessing = open_rollout_dirs(config.data, skip_log)
     train_refs, val_refs = split_rollouts(refs, config.val_fraction, config.seed)
@@ -208,7 +209,13 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
     def no_data() -> str:
         return f"--data: no readable training frames ({skip_log.summary() or 'empty rollouts'})"
 
-    progress = loop.run(train_set, val_set, bool(val_refs), config.epochs, progress, provenance, no_data)
+    def no_val() -> str:
+        return (
+            f"--val-fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
+            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use --val-fraction 0"
+        )
+
+    progress = loop.run(train_set, val_set, bool(val_refs), config.epochs, progress, provenance, no_data, no_val)
     if skip_log.summary():
         loop.say(f"train-vae: {skip_log.summary()}")
     return TrainResult(
