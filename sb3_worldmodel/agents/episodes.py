@@ -31,6 +31,7 @@ from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, default_workers
+from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import WorldModelObsWrapper
 
 
@@ -153,6 +154,7 @@ _worker_state: dict[str, Any] = {}  # one per worker process: what the pool init
 
 
 def _init_worker(spec: AgentSpec) -> None:
+    die_with_parent_if_worker()  # never outlive the run that started this worker, however it ends
     torch.set_num_threads(1)
     _worker_state["agent"], _worker_state["env"] = spec.build()
 

@@ -34,9 +34,16 @@ from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.files import atomic_write, write_json
 from sb3_worldmodel.models.device import resolve_device
+from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import VecWorldModel, load_world_model
 
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
+
+
+def _raw_env(**kwargs: Any):
+    """:func:`make_raw_env` that, in a SubprocVecEnv worker, ends the worker with the training process."""
+    die_with_parent_if_worker()
+    return make_raw_env(**kwargs)
 
 
 def make_training_env(
@@ -50,7 +57,7 @@ def make_training_env(
     env_kwargs = {"fast": config.fast_env, "max_episode_steps": config.max_episode_steps}
     if world_model is None:
         return make_vec_env(
-            make_raw_env,
+            _raw_env,
             config.n_envs,
             seed=seed,
             env_kwargs=env_kwargs,
@@ -58,7 +65,7 @@ def make_training_env(
             wrapper_class=wrap_pixels,
             wrapper_kwargs={"image_size": config.image_size, "frame_stack": config.frame_stack},
         )
-    venv = make_vec_env(make_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
+    venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
     return VecWorldModel(venv, world_model, device=device)
 
 

@@ -49,6 +49,7 @@ from sb3_worldmodel.envs.factory import make_car_racing
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, check_output_dir
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
+from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 
 PolicyLoader = Callable[[str], Any]
 """Loads an agent folder into something with ``wrap_env(env)`` and SB3's ``predict`` (an
@@ -285,6 +286,7 @@ def _worker_init(spec: _CollectorSpec) -> None:
     import cv2
     import torch
 
+    die_with_parent_if_worker()  # never outlive the collect that started this worker, however it ends
     torch.set_num_threads(1)  # one process per core already: no thread pools fighting over the cores
     cv2.setNumThreads(1)
     # A raising initializer only gives the main process a BrokenProcessPool without the cause: keep the error

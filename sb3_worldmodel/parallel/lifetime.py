@@ -1,0 +1,76 @@
+"""
+Worker processes that end with their parent, whatever ends it (SIGTERM, SIGKILL, a crash): no orphan keeps
+collecting rollouts or playing episodes after ``sb3-wm`` is gone.
+
+Two mechanisms, called once at a worker's start by :func:`die_with_parent`:
+
+- on Linux, ``prctl(PR_SET_PDEATHSIG, SIGKILL)``: the kernel kills the worker the moment its parent exits;
+- everywhere, a daemon thread that polls ``os.getppid()`` and exits the worker once it changes (the parent died
+  and the worker was handed to another process).
+
+Files stay safe: every file is written under a temporary name and renamed when complete, so a worker killed
+mid-write leaves at most a temporary, which the next run removes or ignores.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+
+WATCH_INTERVAL_S = 0.5
+"""How often the watchdog thread checks the parent (the fallback where prctl is not available)."""
+
+_PR_SET_PDEATHSIG = 1
+_armed_for: int | None = None
+
+
+def _set_parent_death_signal() -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch(parent: int) -> None:
+    while True:
+        time.sleep(WATCH_INTERVAL_S)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """
+    Make this (worker) process end when its parent process does. Safe to call more than once.
+
+    :param parent: the parent's pid (None: the current parent, ``os.getppid()``)
+    """
+    global _armed_for
+    parent = os.getppid() if parent is None else parent
+    if _armed_for == parent:
+        return
+    _set_parent_death_signal()
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+    threading.Thread(target=_watch, args=(parent,), name="sb3wm-parent-watch", daemon=True).start()
+    _armed_for = parent
+
+
+def die_with_parent_if_worker() -> None:
+    """:func:`die_with_parent` in a process started by :mod:`multiprocessing` (a pool or VecEnv worker)."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+    if not parent.is_alive():  # the process that started this one is gone already
+        os._exit(1)
+    # The direct parent: the starting process itself (spawn), or the forkserver, which exits with it.
+    die_with_parent(os.getppid())
