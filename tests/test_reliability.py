@@ -347,3 +347,11 @@ def test_a_failing_run_is_marked_failed(world, tmp_path, capsys):
     main(["train", "cmaes", "--wm", world["wm"], "--out", str(out), "--generations", "2", *flags])
     info = read_agent_info(out)
     assert info["status"] == "done" and info["progress"]["generations"] == 2
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
+def test_loading_onto_missing_cuda_is_named_not_truncated(world):
+    from sb3_worldmodel.errors import UserError
+
+    with pytest.raises(UserError, match="CUDA is not available"):
+        WorldModel.load(world["wm"], device="cuda")
