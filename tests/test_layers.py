@@ -20,7 +20,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("data",),  # rollout format, collection, datasets, preprocessing
     ("models",),  # ConvVAE, MDRNN, WorldModel, checkpoints
     ("training",),  # the epoch loop of the VAE and the MDN-RNN
-    ("wrappers",),  # WorldModelObsWrapper, VecWorldModel
+    ("wrappers", "dream"),  # WorldModelObsWrapper, VecWorldModel; the dream envs
     ("agents",),  # agent folders, registry, CMA-ES, SB3 algorithms, pixel baselines, episodes
     ("evaluate",),  # sb3-wm evaluate
     ("pipeline",),  # config, stages, report
