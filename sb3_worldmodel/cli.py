@@ -17,6 +17,7 @@ from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.bench import SECTIONS, run_bench
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.data.rollouts import RolloutWorkerError
+from sb3_worldmodel.dream import DreamConfig, write_dream_video
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.files import atomic_write
@@ -206,6 +207,15 @@ def _train(args: argparse.Namespace) -> None:
         )
     }
     overrides["max_episode_steps"] = args.max_steps
+    if not args.dream and (args.temperature is not None or args.dream_starts is not None):
+        raise UserError("--temperature and --dream-starts are for --dream")
+    dream = None
+    if args.dream:
+        dream = DreamConfig(
+            temperature=_default(DreamConfig, "temperature") if args.temperature is None else args.temperature,
+            starts=args.dream_starts,
+            max_episode_steps=args.max_steps or _default(DreamConfig, "max_episode_steps"),
+        )
     if args.stock_env:
         overrides["fast_env"] = False
     with _one_line_warnings("train"):
@@ -218,6 +228,7 @@ def _train(args: argparse.Namespace) -> None:
             seed=args.seed,
             device=args.device,
             progress_bar=not args.no_progress,
+            dream=dream,
             **({"backend": _backend(args)} if args.algo == "cmaes" else {}),
             **overrides,
         )
@@ -274,7 +285,7 @@ def _register_train(subparsers) -> None:
         "--max-steps",
         type=positive_int,
         metavar="T",
-        help="cut training episodes after T steps; None: CarRacing's 1000",
+        help="cut training episodes (and dreams) after T steps; None: CarRacing's 1000",
     )
     parser.add_argument(
         "--stock-env", action="store_true", help="gymnasium's CarRacing-v3 instead of the fast pixel-identical one"
@@ -294,7 +305,64 @@ def _register_train(subparsers) -> None:
         help="cmaes: worker processes scoring candidates; None: one per core, 0: in-process",
     )
     _add_backend_flags(parser, "cmaes: candidate episodes")
+    parser.add_argument(
+        "--dream",
+        action="store_true",
+        help="train inside the world model's dream (the MDN-RNN samples z, reward and done); model selection "
+        "stays in the real env, and agent.json counts the real frames",
+    )
+    parser.add_argument(
+        "--temperature",
+        type=_positive_float,
+        metavar="T",
+        help=f"--dream: MDN temperature (logits / T, sigmas x sqrt(T)); None: {_default(DreamConfig, 'temperature')}",
+    )
+    parser.add_argument(
+        "--dream-starts",
+        nargs="+",
+        metavar="DIR",
+        help="--dream: rollout folders whose first frames start the dreams; None: a fresh real reset per dream",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress display")
+
+
+# --- dream -----------------------------------------------------------------------------------------------------
+def _dream(args: argparse.Namespace) -> None:
+    policy = None
+    if args.agent is not None:
+        policy = load_agent(args.agent, check_hash=False)
+        if policy.obs_mode != "world_model":
+            raise UserError(f"--agent '{args.agent}': a pixel agent cannot act in a dream; give a world-model agent")
+    summary = write_dream_video(
+        args.wm, args.video, args.steps, args.temperature, args.starts, args.seed, policy, fps=args.fps
+    )
+    ended = "the done head ended it" if summary["terminated"] else "not ended by the done head"
+    print(
+        f"wrote {args.video}: {summary['steps']} dream steps, dream return {summary['return']:.1f}, {ended}, "
+        f"{summary['real_frames']} real frame(s) used"
+    )
+
+
+def _register_dream(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "dream",
+        "Dream one episode in the world model (the MDN-RNN samples z, reward and done) and write the VAE decoder's "
+        "frames as an mp4.",
+        _dream,
+    )
+    parser.add_argument("wm", metavar="WM", help="world-model checkpoint")
+    parser.add_argument("--video", required=True, metavar="FILE", help="mp4 file to write")
+    parser.add_argument("--steps", type=positive_int, default=_default(write_dream_video, "steps"), help="at most")
+    parser.add_argument(
+        "--temperature", type=_positive_float, default=_default(write_dream_video, "temperature"), help="MDN T"
+    )
+    parser.add_argument(
+        "--starts", nargs="+", metavar="DIR", help="rollout folders whose first frames start it; None: a real reset"
+    )
+    parser.add_argument("--agent", metavar="DIR", help="agent folder that drives; None: a fixed gentle-gas action")
+    parser.add_argument("--seed", type=_non_negative_int, default=_default(write_dream_video, "seed"), help="seed")
+    parser.add_argument("--fps", type=positive_int, default=_default(write_dream_video, "fps"), help="video fps")
 
 
 def _evaluate(args: argparse.Namespace) -> None:
@@ -642,6 +710,7 @@ REGISTRARS = [
     _register_bench,
     _register_train,
     _register_evaluate,
+    _register_dream,
     _register_collect,
     _register_train_vae,
     _register_train_mdrnn,

@@ -11,6 +11,7 @@ import pytest
 from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.cli import _HelpFormatter, build_parser
 from sb3_worldmodel.data.collect import CollectConfig
+from sb3_worldmodel.dream import write_dream_video
 from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.models.world_model import init_world_model
 from sb3_worldmodel.pipeline.stages import run_pipeline
@@ -21,6 +22,7 @@ LIBRARY = {
     "init-wm": init_world_model,
     "train": train_agent,
     "evaluate": evaluate_folder,
+    "dream": write_dream_video,
     "collect": CollectConfig,
     "train-vae": VAETrainConfig,
     "train-mdrnn": MDRNNTrainConfig,

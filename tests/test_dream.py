@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import cv2
@@ -14,6 +15,11 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import VecCheckNan
 
+from sb3_worldmodel import cli
+from sb3_worldmodel.agents.controller import LinearController
+from sb3_worldmodel.agents.dream import DreamRunner
+from sb3_worldmodel.agents.episodes import run_episode
+from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.dream import (
     DreamConfig,
@@ -149,3 +155,47 @@ def test_dream_video_is_an_mp4_of_decoded_frames(starts, tmp_path):
     capture.release()
     with pytest.raises(UserError, match="mp4"):
         write_dream_video(never_done(), tmp_path / "dream.avi", steps=2, starts=[starts])
+
+
+def test_dream_runner_scores_a_controller_as_the_single_dream_env_does(starts):
+    model = never_done(done_bias=-1.0)  # the done head fires now and then: episodes of different lengths
+    config = DreamConfig(temperature=0.7, starts=[starts], max_episode_steps=40)
+    params = np.random.default_rng(0).normal(0, 0.3, size=(3, 867))
+    with DreamRunner(model, config) as runner:
+        returns, lengths = runner.run([5, 6], params=params)
+    assert returns.shape == lengths.shape == (3, 2) and runner.dream_steps == lengths.sum()
+    env = WorldModelDreamEnv(model, 0.7, [starts], max_episode_steps=40)
+    for p in (0, 2):
+        for s, seed in enumerate((5, 6)):
+            total, length = run_episode(LinearController.from_params(params[p]), env, seed)
+            assert (length, total) == (lengths[p, s], pytest.approx(returns[p, s], rel=1e-5, abs=1e-5))
+
+
+def test_train_cmaes_in_the_dream_selects_in_the_real_env(wm_path, starts, tmp_path):
+    out = tmp_path / "dreamt"
+    argv = ["train", "cmaes", "--wm", wm_path, "--out", str(out), "--dream", "--temperature", "1.5"]
+    argv += ["--generations", "2", "--popsize", "4", "--eval-every", "1", "--eval-episodes", "1", "--max-steps", "20"]
+    cli.main([*argv, "--workers", "0", "--no-progress"])
+    info = json.loads((out / "agent.json").read_text())
+    assert info["dream"] == {"temperature": 1.5, "starts": None, "done_threshold": 0.5, "max_episode_steps": 20}
+    selection = np.loadtxt(out / "selection.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert len(selection) == 2
+    # real frames: 2 selection episodes of at most 20 steps, plus one fresh real first frame per dream (2 x 1)
+    assert 2 < info["env_frames"] <= 2 * 20 + 2 and info["progress"]["env_frames"] == info["env_frames"]
+    assert 2 * 4 <= info["dream_steps"] <= 2 * 4 * 20
+    with pytest.raises(SystemExit):  # another temperature is another run
+        cli.main([*argv[:-1], "1.0", "--workers", "0", "--no-progress", "--generations", "3"])
+
+
+def test_train_ppo_in_the_dream(starts, tmp_path):
+    wm = tmp_path / "wm.pt"
+    never_done(done_bias=-2.0).save(wm)
+    config = {"max_episode_steps": 30, "eval_episodes": 1, "eval_every": 80, "vec_env": "dummy", "n_envs": 2}
+    dream = DreamConfig(temperature=0.5, starts=[starts], max_episode_steps=30)
+    out = train_agent(
+        "ppo", tmp_path / "ppo", wm, config=config, timesteps=80, device="cpu", progress_bar=False, dream=dream
+    )
+    info = json.loads((out / "agent.json").read_text())
+    assert info["dream"]["temperature"] == 0.5 and info["dream_steps"] == 80
+    assert info["env_frames"] == info["progress"]["eval_frames"] > 0  # only the real selection episodes
+    assert (out / "best_model.zip").is_file()

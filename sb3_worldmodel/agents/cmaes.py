@@ -10,6 +10,7 @@ the very same run, on either backend.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -23,6 +24,7 @@ import numpy as np
 
 from sb3_worldmodel.agents.configs import CMAESConfig
 from sb3_worldmodel.agents.controller import LinearController
+from sb3_worldmodel.agents.dream import DreamRunner
 from sb3_worldmodel.agents.episodes import AgentSpec, make_runner
 from sb3_worldmodel.agents.folder import (
     AGENT_FILE,
@@ -34,6 +36,7 @@ from sb3_worldmodel.agents.folder import (
     truncate_csv,
 )
 from sb3_worldmodel.agents.registry import MODEL_FILES
+from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, write_json
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
@@ -109,6 +112,7 @@ def train_cmaes(
     seed: int = 0,
     progress_bar: bool = True,
     backend: BackendConfig | None = None,
+    dream: DreamConfig | None = None,
 ) -> Path:
     """
     Train a linear controller with CMA-ES on the world-model env; rerunning on the same folder resumes the run.
@@ -124,6 +128,9 @@ def train_cmaes(
     :param progress_bar: show a progress bar
     :param backend: where candidates are scored (None: local worker processes, ``config.workers`` of them); the
         run is the same on every backend
+    :param dream: score the candidates inside the MDN-RNN's dream (:mod:`sb3_worldmodel.agents.dream`) instead of
+        the real env; model selection still plays the real selection tracks, and ``env_frames`` counts only real
+        frames (selection episodes and the dreams' fresh first frames), ``dream_steps`` the dreamt ones
     :return: the agent folder
     """
     from tqdm.auto import tqdm
@@ -144,7 +151,7 @@ def train_cmaes(
 
     state_path = out / STATE_FILE
     if previous is not None and state_path.is_file():
-        state = _load_state(state_path, config, seed)
+        state = _load_state(state_path, config, seed, dream)
         if state["generation"] >= config.generations:
             print(f"{out}: already trained for {state['generation']} generations; nothing to do")
             return out
@@ -161,6 +168,8 @@ def train_cmaes(
             "popsize": config.popsize,
             "trials": config.trials,
             "sigma0": config.sigma0,
+            "dream": None if dream is None else dream.to_dict(),
+            "dream_steps": 0,
         }
     es, start = state["es"], state["generation"]
     info = new_agent_info(
@@ -172,6 +181,7 @@ def train_cmaes(
         extra_seeds={"train": "generation g: sb3_worldmodel.agents.cmaes.generation_seeds(seed, g, trials)"},
     )
     info["controller"] = {"obs_size": obs_size, "action_dim": action_dim, "n_params": n_params}
+    info["dream"] = None if dream is None else dream.to_dict()
     if previous is not None:
         info["created"] = previous.get("created", info["created"])
     info["progress"] = _progress(state)
@@ -189,15 +199,25 @@ def train_cmaes(
         fast_env=config.fast_env,
         max_episode_steps=config.max_episode_steps,
     )
+    dreaming = contextlib.nullcontext(None) if dream is None else DreamRunner(world_model, dream, config.fast_env)
     bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     try:
-        with make_runner(spec, workers, backend=backend, max_workers=config.popsize * config.trials) as runner:
+        with (
+            make_runner(spec, workers, backend=backend, max_workers=config.popsize * config.trials) as runner,
+            dreaming as dreams,
+        ):
             for generation in range(start, config.generations):
                 began = time.perf_counter()
                 solutions = es.ask()
                 seeds = generation_seeds(seed, generation, config.trials)
-                returns, lengths = runner.run(seeds, params=solutions)
-                state["env_frames"] = state.get("env_frames", 0) + int(lengths.sum())
+                if dreams is None:
+                    returns, lengths = runner.run(seeds, params=solutions)
+                    state["env_frames"] = state.get("env_frames", 0) + int(lengths.sum())
+                else:
+                    real_before = dreams.real_frames
+                    returns, lengths = dreams.run(seeds, params=solutions)
+                    state["dream_steps"] += int(lengths.sum())
+                    state["env_frames"] += dreams.real_frames - real_before
                 fitness = returns.mean(axis=1)
                 es.tell(solutions, (-fitness).tolist())  # cma minimises
                 done = generation + 1
@@ -250,6 +270,8 @@ def train_cmaes(
     info["status"] = "done"
     info["progress"] = _progress(state)
     info["env_frames"] = state.get("env_frames", 0)
+    if dream is not None:
+        info["dream_steps"] = state["dream_steps"]
     write_json(out / AGENT_FILE, info)
     return out
 
@@ -261,10 +283,11 @@ def _progress(state: dict[str, Any]) -> dict[str, Any]:
         "best_score": None if best == -math.inf else best,
         "best_generation": state["best_generation"],
         "env_frames": state.get("env_frames", 0),
+        **({"dream_steps": state["dream_steps"]} if state.get("dream") is not None else {}),
     }
 
 
-def _load_state(path: Path, config: CMAESConfig, seed: int) -> dict[str, Any]:
+def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig | None) -> dict[str, Any]:
     try:
         state = pickle.loads(path.read_bytes())
     except Exception as exc:  # a damaged pickle raises many kinds
@@ -276,9 +299,10 @@ def _load_state(path: Path, config: CMAESConfig, seed: int) -> dict[str, Any]:
         ("popsize", config.popsize),
         ("trials", config.trials),
         ("sigma0", config.sigma0),
+        ("dream", None if dream is None else dream.to_dict()),
     )
     for key, value in fixed:
-        if state[key] != value:
+        if state.get(key) != value:
             raise UserError(
                 f"--out '{path.parent}': the run there has {key} {state[key]}, not {value}; "
                 f"rerun with the same {key} to resume it, or choose another --out"

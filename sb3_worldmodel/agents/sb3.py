@@ -31,7 +31,9 @@ from sb3_worldmodel.agents.folder import (
 )
 from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import MODEL_FILES
+from sb3_worldmodel.dream import DreamConfig, WorldModelDreamVecEnv
 from sb3_worldmodel.envs.factory import make_raw_env
+from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, write_json
 from sb3_worldmodel.wrappers import VecWorldModel, load_world_model
 
@@ -39,11 +41,32 @@ REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 
 
 def make_training_env(
-    config: SB3AgentConfig, world_model: str | os.PathLike | None, seed: int, device: torch.device | str = "cpu"
+    config: SB3AgentConfig,
+    world_model: str | os.PathLike | None,
+    seed: int,
+    device: torch.device | str = "cpu",
+    dream: DreamConfig | None = None,
 ):
-    """The SB3 training VecEnv: raw frames (Monitor-wrapped, so infos carry episode returns) -> [z, h] or pixels."""
+    """
+    The SB3 training VecEnv: raw frames (Monitor-wrapped, so infos carry episode returns) -> [z, h] or pixels; with
+    ``dream``, ``n_envs`` batched dreams of the world model (VecMonitor-wrapped).
+    """
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    if dream is not None:
+        dreams = WorldModelDreamVecEnv(
+            world_model,
+            config.n_envs,
+            dream.temperature,
+            dream.starts,
+            dream.max_episode_steps,
+            dream.done_threshold,
+            device=device,
+            fast_env=config.fast_env,
+        )
+        dreams.seed(seed)
+        return VecMonitor(dreams)
 
     vec_env_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
     env_kwargs = {"fast": config.fast_env, "max_episode_steps": config.max_episode_steps}
@@ -77,12 +100,19 @@ def train_sb3(
     seed: int,
     device: str,
     progress_bar: bool,
+    dream: DreamConfig | None = None,
 ) -> Path:
     from stable_baselines3.common.utils import get_device
 
     pixels = world_model is None
     torch_device = get_device(device)
     previous = check_resume(out_dir, algo, world_model)
+    dream_settings = None if dream is None else dream.to_dict()
+    if previous and previous.get("dream") != dream_settings:
+        raise UserError(
+            f"--out '{out_dir}': the run there has dream settings {previous.get('dream')}, not {dream_settings}; "
+            "rerun with the same ones to resume it, or choose another --out"
+        )
     model_path = out_dir / MODEL_FILES[algo]["last"]
     progress = (previous or {}).get("progress", {})
     done_steps = int(progress.get("timesteps", 0)) if previous and model_path.is_file() else 0
@@ -94,12 +124,13 @@ def train_sb3(
         info["created"] = previous.get("created", info["created"])
         info["progress"] = progress
     info["seeds"]["train_env"] = train_env_seed(seed, done_steps)
+    info["dream"] = dream_settings
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / AGENT_FILE, info)
     for name in ("episodes.csv", "selection.csv"):
         truncate_csv(out_dir / name, "timesteps", done_steps)
 
-    env = make_training_env(config, world_model, info["seeds"]["train_env"], torch_device)
+    env = make_training_env(config, world_model, info["seeds"]["train_env"], torch_device, dream)
     try:
         if done_steps:
             entry = SB3_ALGORITHMS[algo]
@@ -128,8 +159,14 @@ def train_sb3(
     info = read_agent_info(out_dir)
     info["status"] = "done"
     info["progress"]["timesteps"] = int(model.num_timesteps)
-    # env steps this agent cost: training plus the model-selection episodes
-    info["env_frames"] = int(model.num_timesteps) + int(info["progress"].get("eval_frames", 0))
+    # env steps this agent cost: training plus the model-selection episodes; in a dream, the training steps are
+    # dreamt and only the dreams' fresh first frames (this process's) are real
+    eval_frames = int(info["progress"].get("eval_frames", 0))
+    if dream is None:
+        info["env_frames"] = int(model.num_timesteps) + eval_frames
+    else:
+        info["dream_steps"] = int(model.num_timesteps)
+        info["env_frames"] = eval_frames + int(env.get_attr("real_frames")[0])
     write_json(out_dir / AGENT_FILE, info)
     return out_dir
 

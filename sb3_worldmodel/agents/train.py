@@ -10,6 +10,7 @@ from sb3_worldmodel.agents.cmaes import train_cmaes
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.registry import check_algo, load_config
 from sb3_worldmodel.agents.sb3 import train_sb3
+from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.parallel.backend import BackendConfig
 
@@ -24,6 +25,7 @@ def train_agent(
     device: str = "auto",
     progress_bar: bool = True,
     backend: BackendConfig | None = None,
+    dream: DreamConfig | None = None,
     **overrides: Any,
 ) -> Path:
     """
@@ -38,12 +40,15 @@ def train_agent(
     :param device: torch device of the networks and world model ("auto": CUDA when available)
     :param progress_bar: show a progress display
     :param backend: cmaes: where candidates are scored (None: local worker processes; see docs/scaling.md)
+    :param dream: train inside the world model's dream (model selection stays in the real env)
     :param overrides: config fields that win over ``config`` (None values ignored)
     :return: the agent folder
     """
     check_algo(algo)
     if (world_model is None) == (not pixels):
         raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
+    if dream is not None and pixels:
+        raise UserError("--dream needs --wm: a dream is the world model's, not pixels")
     if algo == "cmaes" and pixels:
         raise UserError("cmaes needs --wm: CMA-ES on pixels is not supported (the linear controller reads [z, h])")
     if world_model is not None and not Path(world_model).is_file():
@@ -52,7 +57,9 @@ def train_agent(
         raise UserError(f"seed must be >= 0, got {seed}")
     cfg = load_config(algo, config, **overrides)
     if algo == "cmaes":
-        return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend)
+        return train_cmaes(
+            out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend, dream=dream
+        )
     if backend is not None and backend.name != "process":
         raise UserError(f"--backend {backend.name} is for cmaes, not {algo}")
-    return train_sb3(algo, Path(out_dir), world_model, cfg, seed, device, progress_bar)
+    return train_sb3(algo, Path(out_dir), world_model, cfg, seed, device, progress_bar, dream)
