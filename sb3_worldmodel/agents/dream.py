@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from sb3_worldmodel.agents.controller import LinearController, squash_actions
+from sb3_worldmodel.agents.episodes import like_a_worker
 from sb3_worldmodel.dream import DreamConfig, Dreamer, DreamStarts
 from sb3_worldmodel.models.world_model import WorldModel
 from sb3_worldmodel.wrappers import load_world_model
@@ -44,7 +45,6 @@ class DreamRunner:
         """Real env frames used so far (fresh resets for the dreams' first frames)."""
         return self.starts.real_frames
 
-    @torch.no_grad()
     def run(
         self, seeds: Sequence[int], deterministic: bool = True, params: Sequence[np.ndarray] | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -55,6 +55,11 @@ class DreamRunner:
         """
         if params is None:
             raise ValueError("DreamRunner runs linear-controller parameters; pass params")
+        with like_a_worker():  # small batches: one torch thread is fastest, and never fights the workers
+            return self._run(seeds, params)
+
+    @torch.no_grad()
+    def _run(self, seeds: Sequence[int], params: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         wm = self.world_model
         obs_size, action_dim = wm.config.obs_size, wm.config.action_dim
         controllers = [LinearController.from_params(p, obs_size, action_dim) for p in params]
