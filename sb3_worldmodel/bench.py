@@ -179,6 +179,56 @@ def _world_model_section(report: BenchReport, quick: bool) -> None:
     bench_world_model(report, init_world_model(0), steps=20 if quick else 200, repeats=1 if quick else 3)
 
 
+def bench_dream(
+    report: BenchReport,
+    world_model: WorldModel,
+    batches: Sequence[int] = (1, 16),
+    steps: int = 200,
+    repeats: int = 3,
+    fast_env: bool = True,
+) -> None:
+    """
+    Dream steps/s (:class:`~sb3_worldmodel.dream.WorldModelDreamVecEnv`) against real env steps/s at the same batch
+    (``n`` fast CarRacing-v3 envs in one process under :class:`VecWorldModel`: env step, encode, LSTM step); one torch
+    thread, random actions, episodes restarting as they end in both.
+    """
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_worldmodel.dream import WorldModelDreamVecEnv
+    from sb3_worldmodel.envs.factory import make_raw_env
+    from sb3_worldmodel.wrappers import VecWorldModel
+
+    section = "Dream vs real env steps/s at equal batch (1 torch thread, random actions)"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    starts = recorded_frames(16)
+    try:
+        for n in batches:
+            rng = np.random.default_rng(0)
+
+            def run(venv, n=n, rng=rng) -> int:
+                venv.reset()
+                low, high = venv.action_space.low, venv.action_space.high
+                for _ in range(steps):
+                    venv.step(rng.uniform(low, high, size=(n, len(low))).astype(np.float32))
+                return steps * n
+
+            dream = WorldModelDreamVecEnv(world_model, n, starts=starts, seed=0)
+            dream_rate = _best_rate(lambda dream=dream: run(dream), repeats)
+            real = VecWorldModel(DummyVecEnv([lambda: make_raw_env(fast_env)] * n), world_model)
+            real_rate = _best_rate(lambda real=real: run(real), repeats)
+            real.close()
+            report.add(section, f"real env + world model, batch {n}", real_rate, "steps/s", "fast CarRacing-v3")
+            report.add(section, f"dream, batch {n}", dream_rate, "steps/s")
+            report.add(section, f"dream / real, batch {n}", dream_rate / real_rate, "x")
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _dream_section(report: BenchReport, quick: bool) -> None:
+    bench_dream(report, init_world_model(0), steps=20 if quick else 200, repeats=1 if quick else 3)
+
+
 def bench_data(report: BenchReport, rollouts: int = 8, max_steps: int = 1000) -> None:
     """Collection frames/s with 1 and 2 workers and bytes per frame on disk."""
     section = "Rollout collection (Brownian policy, fast env, compressed .npz)"
@@ -424,4 +474,5 @@ SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {
     "world-model": _world_model_section,
     "collect": _data_section,
     "vae": _vae_section,
+    "dream": _dream_section,
 }

@@ -64,10 +64,18 @@ class DreamConfig:
         return dataclasses.asdict(self)
 
 
-def _paths(starts: Sequence[str | os.PathLike] | None) -> list[str] | None:
+Starts = Sequence[str | os.PathLike] | np.ndarray | None
+"""Where dreams start: rollout folders (their first frames), raw uint8 frames (N, 96, 96, 3), or None (fresh resets)."""
+
+
+def _paths(starts: Starts) -> list[str] | None:
     if isinstance(starts, (str, os.PathLike)):
         starts = [starts]
-    return None if starts is None else [str(s) for s in starts]
+    return None if starts is None or isinstance(starts, np.ndarray) else [str(s) for s in starts]
+
+
+def _raw_or(starts: Starts, paths: list[str] | None) -> Starts:
+    return starts if isinstance(starts, np.ndarray) else paths
 
 
 def carracing_action_space(action_dim: int) -> gym.spaces.Box:
@@ -137,21 +145,22 @@ class DreamStarts:
     Real first frames that dreams start from, as latents (the VAE's mean).
 
     :param world_model: the world model whose VAE encodes them
-    :param rollouts: rollout folders (their first frames); None: a fresh real reset of CarRacing per dream
+    :param rollouts: rollout folders (their first frames), raw env frames (N, 96, 96, 3) uint8, or None: a fresh
+        real reset of CarRacing per dream
     :param fast_env: fresh resets use the fast pixel-identical CarRacing
     """
 
-    def __init__(
-        self, world_model: WorldModel, rollouts: Sequence[str | os.PathLike] | None = None, fast_env: bool = True
-    ) -> None:
+    def __init__(self, world_model: WorldModel, rollouts: Starts = None, fast_env: bool = True) -> None:
         self.world_model = world_model
         self.fast_env = fast_env
         self.real_frames = 0
         """Real env frames used (fresh resets)."""
         self._env: gym.Env | None = None
         self._pool: torch.Tensor | None = None
-        if rollouts is not None:
-            self._pool = self._encode_rollout_starts(rollouts)
+        if isinstance(rollouts, np.ndarray):
+            self._pool = world_model.encode(rollouts)
+        elif rollouts is not None:
+            self._pool = self._encode_rollout_starts(_paths(rollouts))
 
     def _encode_rollout_starts(self, rollouts: Sequence[str | os.PathLike]) -> torch.Tensor:
         refs, preprocessing = open_rollout_dirs(list(rollouts))
@@ -210,7 +219,7 @@ class WorldModelDreamEnv(gym.Env):
 
     :param ckpt: world-model checkpoint or a loaded :class:`WorldModel`
     :param temperature: MDN temperature
-    :param starts: rollout folders whose first frames start the dreams (None: fresh real resets)
+    :param starts: rollout folders whose first frames start the dreams, raw env frames, or None: fresh real resets
     :param max_episode_steps: time limit
     :param done_threshold: terminate when the done head's probability exceeds it
     :param device: torch device of the world model
@@ -224,7 +233,7 @@ class WorldModelDreamEnv(gym.Env):
         self,
         ckpt: str | os.PathLike | WorldModel,
         temperature: float = 1.0,
-        starts: Sequence[str | os.PathLike] | None = None,
+        starts: Starts = None,
         max_episode_steps: int = DREAM_MAX_STEPS,
         done_threshold: float = 0.5,
         device: torch.device | str = "cpu",
@@ -236,7 +245,7 @@ class WorldModelDreamEnv(gym.Env):
         self.config = DreamConfig(temperature, _paths(starts), done_threshold, max_episode_steps)
         self.world_model = load_world_model(ckpt, device)
         self.dreamer = Dreamer(self.world_model, self.config)
-        self.starts = DreamStarts(self.world_model, self.config.starts, fast_env)
+        self.starts = DreamStarts(self.world_model, _raw_or(starts, self.config.starts), fast_env)
         self.observation_space = world_model_observation_space(self.world_model)
         self.action_space = self.dreamer.action_space
         self.render_mode = render_mode
@@ -306,7 +315,7 @@ class WorldModelDreamVecEnv(VecEnv):
         ckpt: str | os.PathLike | WorldModel,
         num_envs: int,
         temperature: float = 1.0,
-        starts: Sequence[str | os.PathLike] | None = None,
+        starts: Starts = None,
         max_episode_steps: int = DREAM_MAX_STEPS,
         done_threshold: float = 0.5,
         device: torch.device | str = "cpu",
@@ -319,7 +328,7 @@ class WorldModelDreamVecEnv(VecEnv):
         self.config = DreamConfig(temperature, _paths(starts), done_threshold, max_episode_steps)
         self.world_model = load_world_model(ckpt, device)
         self.dreamer = Dreamer(self.world_model, self.config)
-        self.starts = DreamStarts(self.world_model, self.config.starts, fast_env)
+        self.starts = DreamStarts(self.world_model, _raw_or(starts, self.config.starts), fast_env)
         self.render_mode = render_mode
         super().__init__(num_envs, world_model_observation_space(self.world_model), self.dreamer.action_space)
         self._rng = np.random.default_rng(seed)
@@ -400,7 +409,7 @@ def write_dream_video(
     path: str | os.PathLike,
     steps: int = 300,
     temperature: float = 1.0,
-    starts: Sequence[str | os.PathLike] | None = None,
+    starts: Starts = None,
     seed: int = 0,
     policy: Any = None,
     fps: int = 50,

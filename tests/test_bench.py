@@ -21,3 +21,12 @@ def test_bench_env_section_reports_the_ratio():
 
 def test_bench_env_steps():
     assert bench_env_steps(fast=True, steps=20, seed=0) > 0
+
+
+def test_bench_dream_section_reports_the_dream_real_ratio():
+    report = run_bench(["dream"], quick=True)
+    names = [row.name for row in report.rows]
+    rows = ("real env + world model", "dream", "dream / real")
+    assert names == [f"{what}, batch {n}" for n in (1, 16) for what in rows]
+    assert all(row.value > 0 for row in report.rows)
+    assert "dream / real, batch 16" in report.to_markdown()
