@@ -17,7 +17,7 @@ from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.bench import SECTIONS, run_bench
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.data.rollouts import RolloutWorkerError
-from sb3_worldmodel.dream import DreamConfig, write_dream_video
+from sb3_worldmodel.dream import DreamConfig, head_metrics, write_dream_video
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.files import atomic_write
@@ -328,6 +328,13 @@ def _register_train(subparsers) -> None:
 
 # --- dream -----------------------------------------------------------------------------------------------------
 def _dream(args: argparse.Namespace) -> None:
+    if (args.video is None) == (args.heads is None):
+        raise UserError("give one of --video FILE (a dream as an mp4) and --heads DIR (reward and done prediction)")
+    if args.heads is not None:
+        import json
+
+        print(json.dumps(head_metrics(args.wm, args.heads), indent=2))
+        return
     policy = None
     if args.agent is not None:
         policy = load_agent(args.agent, check_hash=False)
@@ -348,11 +355,17 @@ def _register_dream(subparsers) -> None:
         subparsers,
         "dream",
         "Dream one episode in the world model (the MDN-RNN samples z, reward and done) and write the VAE decoder's "
-        "frames as an mp4.",
+        "frames as an mp4; or measure its reward and done heads on recorded rollouts.",
         _dream,
     )
     parser.add_argument("wm", metavar="WM", help="world-model checkpoint")
-    parser.add_argument("--video", required=True, metavar="FILE", help="mp4 file to write")
+    parser.add_argument("--video", metavar="FILE", help="mp4 file to write")
+    parser.add_argument(
+        "--heads",
+        nargs="+",
+        metavar="DIR",
+        help="instead: print the reward head's error and the done head's precision and recall on these rollouts",
+    )
     parser.add_argument("--steps", type=positive_int, default=_default(write_dream_video, "steps"), help="at most")
     parser.add_argument(
         "--temperature", type=_positive_float, default=_default(write_dream_video, "temperature"), help="MDN T"

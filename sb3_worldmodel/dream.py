@@ -404,6 +404,57 @@ class WorldModelDreamVecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
 
+@torch.no_grad()
+def head_metrics(
+    ckpt: str | os.PathLike | WorldModel, rollouts: Sequence[str | os.PathLike], done_threshold: float = 0.5
+) -> dict[str, Any]:
+    """
+    How well the MDN-RNN predicts reward and done on recorded rollouts, teacher-forced: the LSTM reads the real
+    latents (the VAE's mean) and actions, and every step's reward and done predictions are compared with the real
+    ones.
+
+    :param rollouts: rollout folders (held out from the world model's training data, for an honest figure)
+    :return: steps, reward mean absolute error and RMSE, the RMSE of always predicting the mean real reward, the
+        correlation of predicted and real rewards, the same error on the steps that crossed a tile (reward > 0),
+        and done positives, predicted positives, precision and recall at ``done_threshold``
+    """
+    world_model = load_world_model(ckpt)
+    refs, preprocessing = open_rollout_dirs(list(rollouts))
+    if preprocessing != world_model.config.preprocessing:
+        raise UserError(f"--heads: preprocessing {preprocessing} differs from the world model's")
+    predicted, real, done_prob, done = [], [], [], []
+    for ref in refs:
+        rollout = Rollout.load(ref.path)
+        mu, _ = world_model.vae.encode(frames_to_tensor(rollout.frames, world_model.device))
+        actions = torch.as_tensor(rollout.actions, dtype=torch.float32, device=world_model.device)
+        output, _ = world_model.mdrnn(mu[None, :-1], actions[None])
+        predicted.append(output.reward[0].cpu().numpy())
+        done_prob.append(torch.sigmoid(output.done_logit[0]).cpu().numpy())
+        real.append(rollout.rewards)
+        done.append(rollout.terminated)
+    predicted, real = np.concatenate(predicted).astype(np.float64), np.concatenate(real).astype(np.float64)
+    fired, done = np.concatenate(done_prob) > done_threshold, np.concatenate(done)
+    tiles = real > 0
+    true_positives = int((fired & done).sum())
+    return {
+        "rollouts": len(refs),
+        "steps": len(real),
+        "real_reward_mean": float(real.mean()),
+        "predicted_reward_mean": float(predicted.mean()),
+        "reward_mae": float(np.abs(predicted - real).mean()),
+        "reward_rmse": float(np.sqrt(((predicted - real) ** 2).mean())),
+        "reward_rmse_of_the_mean": float(real.std()),
+        "reward_correlation": float(np.corrcoef(predicted, real)[0, 1]) if real.std() and predicted.std() else None,
+        "tile_steps": int(tiles.sum()),
+        "reward_mae_on_tile_steps": float(np.abs(predicted - real)[tiles].mean()) if tiles.any() else None,
+        "done_threshold": done_threshold,
+        "done_positives": int(done.sum()),
+        "done_predicted": int(fired.sum()),
+        "done_precision": true_positives / int(fired.sum()) if fired.any() else None,
+        "done_recall": true_positives / int(done.sum()) if done.any() else None,
+    }
+
+
 def write_dream_video(
     ckpt: str | os.PathLike | WorldModel,
     path: str | os.PathLike,
@@ -466,6 +517,7 @@ __all__ = [
     "Dreamer",
     "WorldModelDreamEnv",
     "WorldModelDreamVecEnv",
+    "head_metrics",
     "sample_mixture",
     "write_dream_video",
 ]

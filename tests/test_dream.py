@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import cv2
 import gymnasium as gym
@@ -21,10 +22,12 @@ from sb3_worldmodel.agents.dream import DreamRunner
 from sb3_worldmodel.agents.episodes import run_episode
 from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
+from sb3_worldmodel.data.rollouts import Rollout
 from sb3_worldmodel.dream import (
     DreamConfig,
     WorldModelDreamEnv,
     WorldModelDreamVecEnv,
+    head_metrics,
     sample_mixture,
     write_dream_video,
 )
@@ -199,3 +202,14 @@ def test_train_ppo_in_the_dream(starts, tmp_path):
     assert info["dream"]["temperature"] == 0.5 and info["dream_steps"] == 80
     assert info["env_frames"] == info["progress"]["eval_frames"] > 0  # only the real selection episodes
     assert (out / "best_model.zip").is_file()
+
+
+def test_head_metrics_on_recorded_rollouts(starts):
+    # a constant reward head: its error is the real rewards' distance from that constant
+    metrics = head_metrics(never_done(reward=-0.1), [starts])
+    assert metrics["steps"] == 3 * 3 and metrics["done_predicted"] == 0 and metrics["done_precision"] is None
+    assert metrics["predicted_reward_mean"] == pytest.approx(-0.1)
+    real = np.concatenate([Rollout.load(path).rewards for path in sorted(Path(starts).glob("rollout_*.npz"))])
+    assert metrics["reward_mae"] == pytest.approx(np.abs(real + 0.1).mean(), abs=1e-5)
+    always = head_metrics(never_done(done_bias=20.0), [starts])
+    assert always["done_predicted"] == 9 and always["done_precision"] == (0.0 if always["done_positives"] == 0 else 1)
