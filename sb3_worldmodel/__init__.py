@@ -2,6 +2,7 @@
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.data.preprocessing import Preprocessing
+from sb3_worldmodel.dream import WorldModelDreamEnv, WorldModelDreamVecEnv
 from sb3_worldmodel.envs import make_car_racing  # importing envs registers sb3_worldmodel/CarRacingFast-v3
 from sb3_worldmodel.errors import CheckpointError, UserError
 from sb3_worldmodel.models.mdrnn import MDRNN, gmm_nll, mdrnn_loss
@@ -17,6 +18,8 @@ __all__ = [
     "UserError",
     "WorldModel",
     "WorldModelConfig",
+    "WorldModelDreamEnv",
+    "WorldModelDreamVecEnv",
     "VecWorldModel",
     "WorldModelObsWrapper",
     "__version__",
