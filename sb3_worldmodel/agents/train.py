@@ -11,6 +11,7 @@ from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.folder import agent_file_mtime, mark_failed
 from sb3_worldmodel.agents.registry import check_algo, load_config
 from sb3_worldmodel.agents.sb3 import train_sb3
+from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import check_output_dir, not_a_file
 from sb3_worldmodel.models.device import resolve_device
@@ -28,6 +29,7 @@ def train_agent(
     device: str = "auto",
     progress_bar: bool = True,
     backend: BackendConfig | None = None,
+    dream: DreamConfig | None = None,
     **overrides: Any,
 ) -> Path:
     """
@@ -42,12 +44,15 @@ def train_agent(
     :param device: torch device of the networks and world model ("auto": CUDA when available)
     :param progress_bar: show a progress display
     :param backend: cmaes: where candidates are scored (None: local worker processes; see docs/scaling.md)
+    :param dream: train inside the world model's dream (model selection stays in the real env)
     :param overrides: config fields that win over ``config`` (None values ignored)
     :return: the agent folder
     """
     check_algo(algo)
     if (world_model is None) == (not pixels):
         raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
+    if dream is not None and pixels:
+        raise UserError("--dream needs --wm: a dream is the world model's, not pixels")
     if algo == "cmaes" and pixels:
         raise UserError("cmaes needs --wm: CMA-ES on pixels is not supported (the linear controller reads [z, h])")
     if world_model is not None and (reason := not_a_file(world_model)):
@@ -64,8 +69,10 @@ def train_agent(
     before = agent_file_mtime(Path(out_dir))
     try:
         if algo == "cmaes":
-            return train_cmaes(out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend)
-        return train_sb3(algo, Path(out_dir), world_model, cfg, seed, torch_device, progress_bar)
+            return train_cmaes(
+                out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend, dream=dream
+            )
+        return train_sb3(algo, Path(out_dir), world_model, cfg, seed, torch_device, progress_bar, dream)
     except BaseException as exc:
         mark_failed(Path(out_dir), exc, before)
         raise
