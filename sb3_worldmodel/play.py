@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_worldmodel.agents.episodes import like_a_worker
+from sb3_worldmodel.agents.episodes import Step, like_a_worker, run_episode
 from sb3_worldmodel.agents.folder import EVAL_SEED, OBS_WORLD_MODEL, Agent, load_agent
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
@@ -31,18 +31,20 @@ BAR = 34
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
-class _LastFrame(gym.Wrapper):
-    """Keeps the raw frame the env returned last, under the agent's observation wrappers."""
+class _LastFrames(gym.Wrapper):
+    """Keeps the raw frames before and after the last step, under the agent's observation wrappers."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         self.frame: np.ndarray | None = None
+        self.previous: np.ndarray | None = None
 
     def reset(self, **kwargs):
         self.frame, info = self.env.reset(**kwargs)
         return self.frame, info
 
     def step(self, action):
+        self.previous = self.frame
         self.frame, *rest = self.env.step(action)
         return (self.frame, *rest)
 
@@ -122,31 +124,17 @@ def play_episode(
 
     :return: (return, length), the same as an evaluation episode on that seed
     """
-    recorder = _LastFrame(make_raw_env(agent.info.get("fast_env", True), None, max_episode_steps))
+    recorder = _LastFrames(make_raw_env(agent.info.get("fast_env", True), None, max_episode_steps))
     env = agent.wrap_env(recorder)
     renderer = PanelRenderer(agent)
-    total, length = 0.0, 0
+
+    def picture(step: Step) -> None:
+        row = np.concatenate(renderer.render(recorder.previous, step.observation, step.next_observation), axis=1)
+        on_frame(np.concatenate([_bar(row.shape[1], step.episode_return, step.length, step.action), row], axis=0))
+
     try:
         with like_a_worker():
-            observation, _ = env.reset(seed=seed)
-            torch.manual_seed(seed)
-            state, episode_start = None, np.ones((1,), dtype=bool)
-            while True:
-                frame = recorder.frame
-                action, state = agent.predict(
-                    observation, state=state, episode_start=episode_start, deterministic=deterministic
-                )
-                next_observation, reward, terminated, truncated, _ = env.step(action)
-                total += float(reward)
-                length += 1
-                episode_start = np.zeros((1,), dtype=bool)
-                if on_frame is not None:
-                    panels = renderer.render(frame, observation, next_observation)
-                    row = np.concatenate(panels, axis=1)
-                    on_frame(np.concatenate([_bar(row.shape[1], total, length, action), row], axis=0))
-                observation = next_observation
-                if terminated or truncated:
-                    return total, length
+            return run_episode(agent, env, seed, deterministic, on_step=None if on_frame is None else picture)
     finally:
         env.close()
 

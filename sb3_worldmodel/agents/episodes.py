@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -36,12 +36,28 @@ from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import WorldModelObsWrapper
 
 
+class Step(NamedTuple):
+    """One step of an episode, as :func:`run_episode` reports it to ``on_step``."""
+
+    observation: np.ndarray
+    """What the policy read."""
+    action: np.ndarray
+    """What it did."""
+    next_observation: np.ndarray
+    """What the env returned."""
+    episode_return: float
+    """The return so far, this step's reward included."""
+    length: int
+    """Steps so far, this one included."""
+
+
 def run_episode(
     policy: Any,
     env: gym.Env,
     seed: int,
     deterministic: bool = True,
     on_frame: Callable[[np.ndarray], None] | None = None,
+    on_step: Callable[[Step], None] | None = None,
 ) -> tuple[float, int]:
     """
     One episode from ``env.reset(seed=seed)`` until it terminates or is truncated.
@@ -50,6 +66,7 @@ def run_episode(
     :param env: the wrapped env the policy reads
     :param seed: episode seed (also seeds torch, for stochastic policies)
     :param on_frame: called with ``env.render()`` after the reset and after every step (videos)
+    :param on_step: called after every step with its :class:`Step` (``sb3-wm play``)
     :return: (return, length)
     """
     observation, _ = env.reset(seed=seed)
@@ -62,12 +79,15 @@ def run_episode(
         action, state = policy.predict(
             observation, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        observation, reward, terminated, truncated, _ = env.step(action)
+        next_observation, reward, terminated, truncated, _ = env.step(action)
         total += float(reward)
         length += 1
         episode_start = np.zeros((1,), dtype=bool)
         if on_frame is not None:
             on_frame(env.render())
+        if on_step is not None:
+            on_step(Step(observation, action, next_observation, total, length))
+        observation = next_observation
         if terminated or truncated:
             return total, length
 
