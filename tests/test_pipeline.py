@@ -17,7 +17,7 @@ import pytest
 
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.pipeline import PipelineConfig, load_pipeline_config, read_experiments
-from sb3_worldmodel.pipeline.report import ALGOS, COLUMNS, agent_folder
+from sb3_worldmodel.pipeline.report import COLUMNS, PAPER_TABLE, agent_folder
 
 CHECKOUT = Path(__file__).resolve().parents[1]
 WHEEL_SOURCES = ("pyproject.toml", "README.md", "sb3_worldmodel", "train")
@@ -90,7 +90,7 @@ def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
     run_dir, first = smoke_run
     report = (run_dir / "report.md").read_text()
     assert "not run" not in report
-    for algo in ALGOS:
+    for algo in PAPER_TABLE:  # the smoke preset runs the paper's agents (experiments 1-6)
         for column in COLUMNS:
             result = json.loads((run_dir / "agents" / agent_folder(algo, column) / "eval.json").read_text())
             assert len(result["returns"]) == 2
