@@ -30,6 +30,7 @@ from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, check_output_dir, check_output_file, file_sha256, write_json
 from sb3_worldmodel.parallel.backend import BackendConfig, default_workers
+from sb3_worldmodel.play import VideoFile
 
 
 @dataclass
@@ -165,8 +166,6 @@ def record_videos(
 
     :return: the video files
     """
-    import cv2
-
     video_dir = Path(video_dir)
     video_dir.mkdir(parents=True, exist_ok=True)
     env = agent.make_env(render_mode="rgb_array", max_episode_steps=max_episode_steps)
@@ -174,23 +173,15 @@ def record_videos(
     paths = []
     try:
         for seed in seeds:
-            path = video_dir / f"episode-{seed}.mp4"
-            partial = video_dir / f".episode-{seed}.partial.mp4"  # cv2 picks the container from the suffix
-            writer: list[cv2.VideoWriter] = []
-
-            def on_frame(frame: np.ndarray, writer=writer, partial=partial) -> None:
-                if not writer:
-                    height, width = frame.shape[:2]
-                    writer.append(cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height)))
-                    if not writer[0].isOpened():
-                        raise UserError(f"--video '{video_dir}': OpenCV cannot write mp4 files there")
-                writer[0].write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-
-            with like_a_worker():
-                run_episode(agent, env, seed, deterministic, on_frame=on_frame)
-            writer[0].release()
-            os.replace(partial, path)
-            paths.append(path)
+            writer = VideoFile(video_dir / f"episode-{seed}.mp4", fps)
+            try:
+                with like_a_worker():
+                    run_episode(agent, env, seed, deterministic, on_frame=writer.add)
+            except BaseException:
+                writer.discard()
+                raise
+            writer.close()
+            paths.append(writer.path)
     finally:
         env.close()
     return paths

@@ -139,8 +139,11 @@ def play_episode(
         env.close()
 
 
-class _VideoFile:
-    """Frames to an mp4 (OpenCV) or a GIF (Pillow: every ``gif_every``-th frame, scaled by ``gif_scale``)."""
+class VideoFile:
+    """
+    RGB frames to an mp4 (OpenCV, mp4v) or a GIF (Pillow: every ``gif_every``-th frame, scaled by ``gif_scale``),
+    under a temporary name until :meth:`close`; :meth:`discard` drops an unfinished one.
+    """
 
     def __init__(self, path: Path, fps: int, gif_every: int = 3, gif_scale: float = 0.5) -> None:
         self.path, self.fps = path, fps
@@ -183,6 +186,11 @@ class _VideoFile:
             self.writer.release()
             os.replace(self.partial, self.path)
 
+    def discard(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+        self.partial.unlink(missing_ok=True)
+
 
 def play(
     agent: Agent | str | os.PathLike,
@@ -214,9 +222,15 @@ def play(
         raise UserError(f"--video '{path}': give a .mp4 or .gif file name")
     if path.is_dir():
         raise UserError(f"--video '{path}': is a folder; give a file name ending in .mp4 or .gif")
+    if any(parent.exists() and not parent.is_dir() for parent in path.parents):
+        raise UserError(f"--video '{path}': a folder on its path is a file")
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = _VideoFile(path, fps)
-    episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps)
+    writer = VideoFile(path, fps)
+    try:
+        episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps)
+    except BaseException:
+        writer.discard()
+        raise
     writer.close()
     return PlayResult(seed, episode_return, length, path, writer.count)
 

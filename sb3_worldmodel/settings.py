@@ -121,16 +121,6 @@ def coerce(name: str, value: Any, hint: Any, where: str) -> Any:
     return value
 
 
-def field_range(cls: type, name: str) -> Range | None:
-    """The :class:`Range` declared on field ``name`` of dataclass ``cls`` (None: unbounded)."""
-    hint = typing.get_type_hints(cls, include_extras=True)[name]
-    hint, bounds = _strip(hint)
-    if typing.get_origin(hint) in (Union, types.UnionType):
-        for option in typing.get_args(hint):
-            bounds = bounds or _strip(option)[1]
-    return bounds
-
-
 def validate(settings: Any, where: str | None = None) -> None:
     """
     Check every field of a settings dataclass against its type and range (call it from ``__post_init__``).

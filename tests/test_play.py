@@ -54,6 +54,9 @@ def test_gif_is_subsampled_and_small(controller_dir, tmp_path):
 def test_bad_video_paths_are_one_line_errors(controller_dir, tmp_path, capsys):
     with pytest.raises(UserError, match=r"give a \.mp4 or \.gif"):
         play(controller_dir, tmp_path / "episode.avi", max_episode_steps=STEPS)
+    (tmp_path / "afile").touch()
+    with pytest.raises(UserError, match="a folder on its path is a file"):
+        play(controller_dir, tmp_path / "afile" / "episode.mp4", max_episode_steps=STEPS)
     with pytest.raises(SystemExit) as exit_info:
         main(["play", str(controller_dir), "--video", str(tmp_path / "x.txt")])
     assert exit_info.value.code == 2

@@ -20,14 +20,14 @@ def squash_actions(raw: np.ndarray, squash: str = "clip_brake") -> np.ndarray:
         brake = (tanh + 1) / 2, which brakes at 0.5 at W = 0 (this project's squashing before the choice was
         measured; docs/results.md)
     """
-    if squash not in SQUASHES:
-        raise UserError(f"squash: {squash!r} is not one of {', '.join(SQUASHES)}")
     action = np.tanh(raw)
     action[..., 1] = (action[..., 1] + 1.0) / 2.0
     if squash == "clip_brake":
         action[..., 2] = np.clip(action[..., 2], 0.0, 1.0)
-    else:
+    elif squash == "affine":
         action[..., 2] = (action[..., 2] + 1.0) / 2.0
+    else:
+        raise UserError(f"squash: {squash!r} is not one of {', '.join(SQUASHES)}")
     return action
 
 

@@ -13,6 +13,7 @@ from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
 from sb3_worldmodel.agents.controller import LinearController
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.files import read_yaml
 from sb3_worldmodel.settings import load_settings
 
 ALGOS: tuple[str, ...] = ("cmaes", *SB3_ALGORITHMS)
@@ -60,8 +61,6 @@ def load_config(
     if isinstance(config, AgentConfig) and not isinstance(config, cls):
         raise UserError(f"{where}: got a {type(config).__name__}, expected a {cls.__name__}")
     if isinstance(config, (str, os.PathLike)):
-        from sb3_worldmodel.files import read_yaml
-
         config, where = read_yaml(config), f"config '{config}'"
     if isinstance(config, dict):
         config = dict(config)
