@@ -91,6 +91,19 @@ def test_rerun_skips_rollouts_on_disk(rollout_dir):
     assert {p: p.stat().st_mtime_ns for p in rollout_dir.glob("rollout_*.npz")} == mtimes
 
 
+def test_rerun_sorts_a_manifest_left_in_completion_order(rollout_dir, tmp_path):
+    # Workers finish in any order; a run killed after its last rollout but before the sorted rewrite leaves
+    # the manifest in completion order. The rerun has nothing to collect and still leaves it in seed order.
+    data = tmp_path / "rollouts"
+    shutil.copytree(rollout_dir, data)
+    manifest = data / "manifest.jsonl"
+    reference = manifest.read_text()
+    manifest.write_text("".join(reversed(reference.splitlines(keepends=True))))
+    summary = collect_rollouts(CollectConfig(str(data), rollouts=3, workers=2, max_steps=STEPS, progress=False))
+    assert summary.collected == 0
+    assert manifest.read_text() == reference
+
+
 def test_resume_with_other_settings_is_refused(rollout_dir, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["collect", "--out", str(rollout_dir), "--rollouts", "3", "--max-steps", "60"])

@@ -90,10 +90,20 @@ def kill_mid_run(
     processes (at least ``workers`` of them, when it had not finished) are gone 5 s later.
     """
     process = subprocess.Popen(cli(*args), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    reached = wait_until(milestone, 120, process)
+    seen: set[int] = set()  # every child observed, since workers that finished their share may exit before the kill
+
+    def watching(condition: Callable[[], bool]) -> Callable[[], bool]:
+        def check() -> bool:
+            seen.update(children(process.pid))
+            return condition()
+
+        return check
+
+    reached = wait_until(watching(milestone), 120, process)
     delay = RNG.uniform(0, max_delay)
-    time.sleep(delay)
-    kids = children(process.pid)
+    wait_until(watching(lambda: False), delay, process)
+    seen.update(children(process.pid))
+    kids = sorted(seen)
     finished = process.poll() is not None
     assert finished or len(kids) >= workers, f"{tool}: expected {workers} worker processes, found {kids}"
     process.kill()

@@ -505,7 +505,7 @@ def collect_rollouts(config: CollectConfig, load_policy: PolicyLoader | None = N
                 bar.close()
                 if hasattr(results, "close"):
                     results.close()
-                write_manifest(folder, entries)
+        write_manifest(folder, entries)  # sorted, also when a killed run left every file but an unsorted manifest
         seconds = time.perf_counter() - start
     return CollectSummary(
         out=str(folder),

@@ -282,6 +282,9 @@ def manifest_entry(rollout: Rollout, policy: str) -> dict[str, Any]:
 
 def write_manifest(data_dir: Path, entries: dict[str, dict[str, Any]]) -> None:
     lines = "".join(json.dumps(entries[name]) + "\n" for name in sorted(entries))
+    path = data_dir / MANIFEST_FILE
+    if path.is_file() and path.read_text() == lines:
+        return
     atomic_write(data_dir / MANIFEST_FILE, lambda tmp: Path(tmp).write_text(lines))
 
 
