@@ -28,7 +28,14 @@ from sb3_worldmodel.agents.episodes import (
 from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent, read_agent_info, resolve_world_model
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write, check_output_dir, check_output_file, file_sha256, write_json
+from sb3_worldmodel.files import (
+    atomic_write,
+    check_output_dir,
+    check_output_file,
+    file_sha256,
+    resolve_path,
+    write_json,
+)
 from sb3_worldmodel.parallel.backend import BackendConfig, default_workers
 from sb3_worldmodel.play import VideoFile
 
@@ -212,6 +219,7 @@ def evaluate_folder(
     seeds = evaluation_seeds(episodes, seed)
     if video_episodes < 0:
         raise UserError(f"--video-episodes must be >= 0, got {video_episodes}")
+    agent_dir = resolve_path(agent_dir)
     read_agent_info(agent_dir)  # the agent folder first: its errors name it
     out_path = Path(out) if out is not None else Path(agent_dir) / "eval.json"
     check_output_file(out_path, f"--out '{out_path}'")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.resources
 import json
 import os
 import tempfile
@@ -10,6 +11,52 @@ from pathlib import Path
 from typing import Any
 
 from sb3_worldmodel.errors import UserError
+
+TRAIN_PACKAGE = "sb3_worldmodel.train"
+"""The top-level ``train/`` folder of the repository (presets, agent configs), installed as this package."""
+
+
+def shipped_names(folder: str, suffix: str = ".yaml") -> list[str]:
+    """Names (without ``suffix``) of the files in a folder of ``train/``, e.g. ``shipped_names("agents")``."""
+    entries = importlib.resources.files(TRAIN_PACKAGE).joinpath(folder).iterdir()
+    return sorted(entry.name.removesuffix(suffix) for entry in entries if entry.name.endswith(suffix))
+
+
+PRETRAINED_PREFIX = "pretrained:"
+PRETRAINED_ENV = "SB3WM_PRETRAINED"
+
+
+def pretrained_dir() -> Path:
+    """Where ``pretrained:NAME`` looks: ``$SB3WM_PRETRAINED``, else the repository's ``pretrained/`` folder."""
+    return Path(os.environ.get(PRETRAINED_ENV) or Path(__file__).resolve().parents[1] / "pretrained")
+
+
+def pretrained_names() -> list[str]:
+    """The shipped models: world models (``NAME.pt``) and agent folders (``NAME/agent.json``)."""
+    folder = pretrained_dir()
+    if not folder.is_dir():
+        return []
+    models = [p.stem for p in folder.glob("*.pt")]
+    return sorted(models + [p.parent.name for p in folder.glob("*/agent.json")])
+
+
+def resolve_path(path: str | os.PathLike) -> Path:
+    """
+    A path, or for ``pretrained:NAME`` the shipped model of that name: the world model ``pretrained/NAME.pt`` or
+    the agent folder ``pretrained/NAME/``.
+
+    :raises UserError: no shipped model has that name
+    """
+    text = os.fspath(path)
+    if not text.startswith(PRETRAINED_PREFIX):
+        return Path(path)
+    name = text[len(PRETRAINED_PREFIX) :]
+    folder = pretrained_dir()
+    for candidate in (folder / f"{name}.pt", folder / name):
+        if name and "/" not in name and candidate.exists():
+            return candidate
+    shipped = ", ".join(pretrained_names()) or "none"
+    raise UserError(f"'{text}': no pretrained model of that name in '{folder}' (shipped: {shipped})")
 
 
 def _umask() -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from sb3_worldmodel.agents import (
     train_agent,
     wrap_pixels,
 )
+from sb3_worldmodel.agents.sb3 import make_training_env
 from sb3_worldmodel.data.preprocessing import Preprocessing
 from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
@@ -138,6 +140,51 @@ def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
 
     result = evaluate_agent(out, episodes=2, workers=0, max_episode_steps=50)
     assert len(result.returns) == 2 and all(length == 50 for length in result.lengths)
+
+
+def test_no_progress_termination_ends_a_standing_car():
+    env = make_raw_env(max_episode_steps=200, no_progress_patience=30)
+    env.reset(seed=0)
+    rewards = []
+    for _ in range(200):
+        _, reward, terminated, truncated, info = env.step(np.zeros(3, np.float32))
+        rewards.append(reward)
+        if terminated or truncated:
+            break
+    # the start tile pays once, then 30 steps of -0.1 end it, well before the 200-step limit
+    assert rewards[0] > 0 and len(rewards) == 31
+    assert terminated and not truncated and info["no_progress"]
+
+
+def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):
+    tuned = load_config("ppo", "ppo_tuned")
+    assert tuned.use_sde and tuned.normalize_reward and tuned.lr_schedule == "linear" and tuned.no_progress_patience
+    small = {"n_steps": 40, "batch_size": 40, "n_epochs": 2, "no_progress_patience": 10, "timesteps": 160}
+    config = dataclasses.replace(tuned, **SB3_TEST_CONFIG, **small)
+    out = tmp_path / "ppo_tuned"
+    train_agent("ppo", out, wm_path, config=config, device="cpu", progress_bar=False)
+    assert (out / "vec_normalize.pkl").is_file()
+    # training episodes end on no progress (the Brownian-free start of PPO rarely finds new tiles in 10 steps)
+    lengths = [int(e["length"]) for e in _episodes(out / "episodes.csv")]
+    assert lengths and max(lengths) < 50
+    agent = load_agent(out, which="last")
+    assert agent.policy.use_sde and agent.policy.lr_schedule(0.5) == pytest.approx(1.5e-4)
+    # Resuming restores the reward statistics (their count goes on from the saved run).
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    def saved_count() -> float:
+        env = make_training_env(dataclasses.replace(config, normalize_reward=False), wm_path, 0)
+        count = VecNormalize.load(str(out / "vec_normalize.pkl"), env).ret_rms.count
+        env.close()
+        return count
+
+    before = saved_count()
+    longer = dataclasses.replace(config, timesteps=240)
+    train_agent("ppo", out, wm_path, config=longer, device="cpu", progress_bar=False)
+    assert saved_count() > before + 79  # 80 more steps on top of the saved statistics
+    # Selection and evaluation play CarRacing's own episodes: no early end.
+    result = evaluate_agent(out, episodes=1, workers=0, max_episode_steps=50)
+    assert result.lengths[0] == 50
 
 
 def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_path):

@@ -13,6 +13,7 @@ import numpy as np
 from sb3_contrib import TQC
 from stable_baselines3 import DDPG, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 from sb3_worldmodel.agents.configs import SB3AgentConfig
@@ -54,6 +55,10 @@ class PPOConfig(SB3AgentConfig):
     """One features layer for actor and critic (False: each has its own, like the paper's two networks)."""
     log_std_init: float = 0.0
     """Initial log sigma (SB3's sigma is a learnt parameter, not an output of the actor: see ppo.yaml)."""
+    use_sde: bool = False
+    """Generalised state-dependent exploration (gSDE) instead of independent Gaussian noise."""
+    sde_sample_freq: int = -1
+    """With gSDE: resample the exploration matrix every this many steps (-1: once per rollout)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -114,6 +119,13 @@ def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool) -> dict[str, Any
     }
 
 
+def learning_rate(config: SB3AgentConfig) -> float | LinearSchedule:
+    """SB3's learning_rate argument: the number, or a schedule from it down to 0 (``lr_schedule: linear``)."""
+    if config.lr_schedule == "linear":
+        return LinearSchedule(config.learning_rate, 0.0, 1.0)
+    return config.learning_rate
+
+
 def clip_schedule(config: PPOConfig, n_envs: int) -> StepDecaySchedule:
     """The paper's clip range 0.1 -> 0.01, x0.995 per update, as an SB3 schedule."""
     return StepDecaySchedule(
@@ -134,7 +146,7 @@ def ppo_kwargs(config: PPOConfig, env: Any, pixels: bool) -> dict[str, Any]:
     )
     return {
         "policy": "CnnPolicy" if pixels else "MlpPolicy",
-        "learning_rate": config.learning_rate,
+        "learning_rate": learning_rate(config),
         "n_steps": config.n_steps,
         "batch_size": config.batch_size,
         "n_epochs": config.n_epochs,
@@ -144,6 +156,8 @@ def ppo_kwargs(config: PPOConfig, env: Any, pixels: bool) -> dict[str, Any]:
         "ent_coef": config.ent_coef,
         "vf_coef": config.vf_coef,
         "max_grad_norm": config.max_grad_norm,
+        "use_sde": config.use_sde,
+        "sde_sample_freq": config.sde_sample_freq,
         "policy_kwargs": policy_kwargs,
     }
 
@@ -173,7 +187,7 @@ def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
     )
     return {
         "policy": PaperDDPGPolicy,
-        "learning_rate": config.learning_rate,
+        "learning_rate": learning_rate(config),
         "buffer_size": config.buffer_size,
         "learning_starts": config.learning_starts,
         "batch_size": config.batch_size,
@@ -245,7 +259,7 @@ def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[s
     ent_coef: str | float = config.ent_coef if config.ent_coef.startswith("auto") else float(config.ent_coef)
     kwargs = {
         "policy": "CnnPolicy" if pixels else "MlpPolicy",
-        "learning_rate": config.learning_rate,
+        "learning_rate": learning_rate(config),
         "buffer_size": config.buffer_size,
         "learning_starts": config.learning_starts,
         "batch_size": config.batch_size,

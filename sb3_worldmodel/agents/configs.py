@@ -13,6 +13,8 @@ from sb3_worldmodel.agents.controller import SQUASHES
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
+LR_SCHEDULES = ("constant", "linear")
+
 
 @dataclass
 class AgentConfig:
@@ -36,7 +38,7 @@ class AgentConfig:
 
 @dataclass
 class SB3AgentConfig(AgentConfig):
-    """Settings PPO and DDPG share."""
+    """Settings the SB3 algorithms share."""
 
     timesteps: Positive[int] = 250_000
     """Total env steps over all envs."""
@@ -48,6 +50,12 @@ class SB3AgentConfig(AgentConfig):
     """Worker processes of the model-selection evaluations (0: in the training process)."""
     learning_rate: Positive[float] = 1e-4
     """Adam learning rate of actor and critic (the paper: 0.0001)."""
+    lr_schedule: str = "constant"
+    """"constant", or "linear": from learning_rate down to 0 at the last timestep."""
+    normalize_reward: bool = False
+    """Train on rewards scaled by a running estimate of the return's std (VecNormalize; observations untouched)."""
+    no_progress_patience: Positive[int] | None = None
+    """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
     gamma: Probability = 0.99
     """Discount (not given in the paper; SB3's default)."""
     features_dim: Positive[int] = 512
@@ -63,6 +71,10 @@ class SB3AgentConfig(AgentConfig):
         super().__post_init__()
         if self.vec_env not in ("subproc", "dummy"):
             raise UserError(f"config vec_env: {self.vec_env!r} is not one of 'subproc', 'dummy'")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise UserError(
+                f"config lr_schedule: {self.lr_schedule!r} is not one of {', '.join(map(repr, LR_SCHEDULES))}"
+            )
 
 
 @dataclass

@@ -35,7 +35,7 @@ from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import ALGOS, MODEL_FILES, load_policy
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir
+from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
 
 OBS_WORLD_MODEL = "world_model"
@@ -65,7 +65,7 @@ def read_agent_info(agent_dir: str | os.PathLike) -> dict[str, Any]:
 
     :raises UserError: no such folder, no or unreadable agent.json, an unknown format
     """
-    agent_dir = Path(agent_dir)
+    agent_dir = resolve_path(agent_dir)
     label = f"agent folder '{agent_dir}'"
     if reason := not_a_dir(agent_dir):
         raise UserError(f"{label}: {reason}")
@@ -240,7 +240,7 @@ def load_agent(
     """
     if which not in ("best", "last"):
         raise UserError(f"which: expected 'best' or 'last', got {which!r}")
-    agent_dir = Path(agent_dir)
+    agent_dir = resolve_path(agent_dir)
     info = read_agent_info(agent_dir)
     model_path = agent_dir / MODEL_FILES[info["algo"]][which]
     if not model_path.is_file():

@@ -5,6 +5,7 @@ CMA-ES is ours (:mod:`.controller`, :mod:`.cmaes`); the SB3 algorithms come from
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
 from sb3_worldmodel.agents.controller import LinearController
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import read_yaml
+from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml, shipped_names
 from sb3_worldmodel.settings import load_settings
 
 ALGOS: tuple[str, ...] = ("cmaes", *SB3_ALGORITHMS)
@@ -39,6 +40,21 @@ def check_algo(algo: str) -> None:
         raise UserError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
 
 
+def packaged_config(config: str | os.PathLike) -> str | os.PathLike:
+    """
+    A config file: ``config`` itself, or for a bare name such as ``ppo_tuned`` that is not a file here, the
+    config of that name shipped in the package (``train/agents/ppo_tuned.yaml``).
+    """
+    name = os.fspath(config)
+    if os.path.exists(name) or os.sep in name or "/" in name or name.endswith((".yaml", ".yml")):
+        return config
+    resource = importlib.resources.files(TRAIN_PACKAGE).joinpath("agents", f"{name}.yaml")
+    if not resource.is_file():
+        shipped = ", ".join(shipped_names("agents"))
+        raise UserError(f"config '{name}': no such file, and no shipped config of that name (shipped: {shipped})")
+    return str(resource)
+
+
 def load_config(
     algo: str,
     config: str | os.PathLike | dict[str, Any] | AgentConfig | None = None,
@@ -61,7 +77,8 @@ def load_config(
     if isinstance(config, AgentConfig) and not isinstance(config, cls):
         raise UserError(f"{where}: got a {type(config).__name__}, expected a {cls.__name__}")
     if isinstance(config, (str, os.PathLike)):
-        config, where = read_yaml(config), f"config '{config}'"
+        path = packaged_config(config)
+        config, where = read_yaml(path), f"config '{config}'"
     if isinstance(config, dict):
         config = dict(config)
         file_algo = config.pop("algo", algo)

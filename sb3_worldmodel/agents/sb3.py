@@ -40,6 +40,8 @@ from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import VecWorldModel, load_world_model
 
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
+VEC_NORMALIZE_FILE = "vec_normalize.pkl"
+"""The reward normaliser's running statistics (``normalize_reward``), for resuming; acting never needs them."""
 
 
 def _raw_env(**kwargs: Any):
@@ -59,6 +61,21 @@ def make_training_env(
     The SB3 training VecEnv: raw frames (Monitor-wrapped, so infos carry episode returns) -> [z, h] or pixels; with
     ``dream``, ``n_envs`` batched dreams of the world model (VecMonitor-wrapped).
     """
+    env = _make_observing_env(config, world_model, seed, device, dream)
+    if config.normalize_reward:
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.gamma)
+    return env
+
+
+def _make_observing_env(
+    config: SB3AgentConfig,
+    world_model: str | os.PathLike | None,
+    seed: int,
+    device: torch.device | str,
+    dream: DreamConfig | None,
+):
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
@@ -77,7 +94,11 @@ def make_training_env(
         return VecMonitor(dreams)
 
     vec_env_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
-    env_kwargs = {"fast": config.fast_env, "max_episode_steps": config.max_episode_steps}
+    env_kwargs = {
+        "fast": config.fast_env,
+        "max_episode_steps": config.max_episode_steps,
+        "no_progress_patience": config.no_progress_patience,
+    }
     if world_model is None:
         return make_vec_env(
             _raw_env,
@@ -90,6 +111,24 @@ def make_training_env(
         )
     venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
     return VecWorldModel(venv, world_model, device=device)
+
+
+def _restore_vec_normalize(stats: Path, env):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    restored = VecNormalize.load(str(stats), env.venv)
+    restored.training = True
+    return restored
+
+
+def save_checkpoint(model, agent_dir: Path, config: SB3AgentConfig, algo: str) -> None:
+    """The checkpoint a rerun resumes from: the model and, where used, replay buffer and reward statistics."""
+    model.save(agent_dir / MODEL_FILES[algo]["last"])
+    if getattr(config, "save_replay_buffer", False):
+        model.save_replay_buffer(agent_dir / REPLAY_BUFFER_FILE)
+    normalizer = model.get_vec_normalize_env()
+    if normalizer is not None:
+        atomic_write(agent_dir / VEC_NORMALIZE_FILE, lambda tmp: normalizer.save(str(tmp)))
 
 
 def build_model(algo: str, config: SB3AgentConfig, env, pixels: bool, seed: int, device, tensorboard_log: str):
@@ -140,6 +179,9 @@ def train_sb3(
     try:
         if done_steps:
             entry = SB3_ALGORITHMS[algo]
+            stats = out_dir / VEC_NORMALIZE_FILE
+            if config.normalize_reward and stats.is_file():
+                env = _restore_vec_normalize(stats, env)
             model = entry.sb3_class.load(model_path, env=env, device=torch_device)
             replay = out_dir / REPLAY_BUFFER_FILE
             if replay.is_file() and hasattr(model, "load_replay_buffer"):
@@ -161,7 +203,7 @@ def train_sb3(
         )
     finally:
         env.close()
-    model.save(model_path)
+    save_checkpoint(model, out_dir, config, algo)
     info = read_agent_info(out_dir)
     info["status"] = "done"
     info["progress"]["timesteps"] = int(model.num_timesteps)
@@ -289,9 +331,7 @@ class ModelSelectionCallback(BaseCallback):
     def _select(self) -> None:
         files = MODEL_FILES[self.info["algo"]]
         last = self.agent_dir / files["last"]
-        self.model.save(last)
-        if getattr(self.config, "save_replay_buffer", False):
-            self.model.save_replay_buffer(self.agent_dir / REPLAY_BUFFER_FILE)
+        save_checkpoint(self.model, self.agent_dir, self.config, self.info["algo"])
         steps = self.config.max_episode_steps
         if self._agent is not None:
             source: Agent | AgentSpec = self._agent

@@ -13,7 +13,7 @@ from sb3_worldmodel.agents.registry import check_algo, load_config
 from sb3_worldmodel.agents.sb3 import train_sb3
 from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import check_output_dir, not_a_file
+from sb3_worldmodel.files import check_output_dir, not_a_file, resolve_path
 from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.parallel.backend import BackendConfig
 from sb3_worldmodel.wrappers import load_world_model
@@ -55,6 +55,8 @@ def train_agent(
         raise UserError("--dream needs --wm: a dream is the world model's, not pixels")
     if algo == "cmaes" and pixels:
         raise UserError("cmaes needs --wm: CMA-ES on pixels is not supported (the linear controller reads [z, h])")
+    if world_model is not None:
+        world_model = resolve_path(world_model)
     if world_model is not None and (reason := not_a_file(world_model)):
         raise UserError(f"world-model checkpoint '{world_model}': {reason}")
     if seed < 0:

@@ -16,6 +16,7 @@ from sb3_worldmodel.envs.car_racing import (
     resolve_env_id,
 )
 from sb3_worldmodel.envs.factory import env_id, make_car_racing, make_raw_env
+from sb3_worldmodel.envs.shaping import NoProgressTermination
 
 __all__ = [
     "CAR_RACING_SOURCE_SHA256",
@@ -25,6 +26,7 @@ __all__ = [
     "STOCK_ENV_ID",
     "VERIFIED_GYMNASIUM",
     "FastCarRacing",
+    "NoProgressTermination",
     "car_racing_source_hash",
     "env_id",
     "fast_env_supported",

@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 
 from sb3_worldmodel.envs.car_racing import resolve_env_id
+from sb3_worldmodel.envs.shaping import NoProgressTermination
 
 
 def make_car_racing(fast: bool = True, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
@@ -28,13 +29,23 @@ def env_id(fast: bool = True) -> str:
     return resolve_env_id(fast)
 
 
-def make_raw_env(fast: bool = True, render_mode: str | None = None, max_episode_steps: int | None = None) -> gym.Env:
+def make_raw_env(
+    fast: bool = True,
+    render_mode: str | None = None,
+    max_episode_steps: int | None = None,
+    no_progress_patience: int | None = None,
+) -> gym.Env:
     """
     A CarRacing-v3 env with raw 96x96x3 frames.
 
     :param fast: the fast pixel-identical CarRacing (:mod:`sb3_worldmodel.envs.car_racing`) instead of gymnasium's
     :param render_mode: ``"rgb_array"`` for videos
     :param max_episode_steps: cut episodes after this many steps (None: the env's 1000)
+    :param no_progress_patience: training only: end episodes after this many consecutive negative-reward steps
+        (:class:`NoProgressTermination`; None: never)
     """
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    return make_car_racing(fast=fast, render_mode=render_mode, **kwargs)
+    env = make_car_racing(fast=fast, render_mode=render_mode, **kwargs)
+    if no_progress_patience is not None:
+        env = NoProgressTermination(env, no_progress_patience)
+    return env

@@ -6,13 +6,12 @@ import hashlib
 import os
 import pickle
 import zipfile
-from pathlib import Path
 from typing import Any
 
 import torch
 
 from sb3_worldmodel.errors import CheckpointError
-from sb3_worldmodel.files import atomic_write, not_a_file
+from sb3_worldmodel.files import atomic_write, not_a_file, resolve_path
 from sb3_worldmodel.models.device import resolve_device
 
 FORMAT = "sb3-worldmodel"
@@ -85,7 +84,7 @@ def load_checkpoint(path: str | os.PathLike, kind: str, device: torch.device | s
         format or another kind
     :raises UserError: ``device`` is unknown or unavailable (CUDA on a machine without it)
     """
-    path = Path(path)
+    path = resolve_path(path)
     label = f"{kind.replace('_', '-')} checkpoint '{path}'"
     target = resolve_device(device)
     if reason := not_a_file(path):

@@ -17,14 +17,11 @@ from typing import Any
 
 from sb3_worldmodel.agents.registry import ALGOS, load_config
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import read_yaml
+from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml
 from sb3_worldmodel.parallel.backend import BackendConfig
 from sb3_worldmodel.settings import NonNegative, Positive, load_settings
 from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig
 from sb3_worldmodel.training.vae import VAETrainConfig
-
-TRAIN_PACKAGE = "sb3_worldmodel.train"
-"""The top-level ``train/`` folder of the repository, installed as this package."""
 
 
 @contextlib.contextmanager

@@ -1,0 +1,35 @@
+# PPO on [z, h] with settings that suit SB3 rather than the paper's (`sb3-wm train ppo --config ppo_tuned`).
+# Starting point: RL Baselines3 Zoo's CarRacing PPO (gSDE, long rollouts, 10 epochs, linear learning rate),
+# on 8 envs. Every lever below is a documented setting of PPOConfig; docs/results.md lists what each one measured.
+algo: ppo
+
+timesteps: 500000
+n_envs: 8
+n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
+batch_size: 128
+n_epochs: 10
+learning_rate: 3.0e-4
+lr_schedule: linear        # 3e-4 -> 0 over the run
+gamma: 0.99
+gae_lambda: 0.95
+ent_coef: 0.0
+clip_range: 0.2            # constant: decay 1.0
+clip_range_min: 0.2
+clip_range_decay: 1.0
+vf_coef: 0.5
+max_grad_norm: 0.5
+
+use_sde: true              # gSDE: exploration noise that depends on the state, smooth within a rollout
+sde_sample_freq: 4         # new exploration matrix every 4 steps
+log_std_init: -2.0         # gSDE's small initial noise
+
+normalize_reward: true     # VecNormalize on rewards only (training; evaluation sees CarRacing's own)
+no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile
+
+features_dim: 512          # the paper's 512 layer in front of both heads
+pi_arch: [256]
+vf_arch: [256]
+share_features_extractor: false
+
+eval_every: 25000
+eval_episodes: 10
