@@ -469,10 +469,79 @@ def bench_vae_memory(
     return results
 
 
+def bench_train(
+    report: BenchReport, n_envs: int = 8, timesteps: int = 8192, gradient_steps: int = 200, quick: bool = False
+) -> None:
+    """
+    SB3 training speed on [z, h] against the env plus world model alone, at equal n_envs (raw-frame envs in a
+    SubprocVecEnv, one batched VecWorldModel encode per step, as ``sb3-wm train`` runs them): PPO's training
+    steps/s with the paper's and the tuned settings (collection and updates over about ``timesteps`` steps;
+    model selection left out), and the off-policy algorithms' ms per gradient step at batch 256.
+    """
+    import dataclasses
+
+    from sb3_worldmodel.agents.registry import load_config
+    from sb3_worldmodel.agents.sb3 import build_model, make_training_env
+
+    section = f"SB3 training on [z, h], {n_envs} envs ({os.cpu_count()} cores)"
+    with tempfile.TemporaryDirectory() as tmp:
+        wm_path = Path(tmp) / "world_model.pt"
+        init_world_model(0).save(wm_path)
+        vec_env = "dummy" if quick else "subproc"  # quick: no worker start-up
+        env = make_training_env(load_config("ppo", None, n_envs=n_envs, vec_env=vec_env), wm_path, 0)
+        try:
+            steps = 50 if quick else 500
+            rng = np.random.default_rng(0)
+            low, high = env.action_space.low, env.action_space.high
+
+            def random_steps() -> int:
+                env.reset()
+                for _ in range(steps):
+                    env.step(rng.uniform(low, high, size=(n_envs, len(low))).astype(np.float32))
+                return steps * n_envs
+
+            env_rate = _best_rate(random_steps, 1 if quick else 2)
+            report.add(section, "env + world model (random actions)", env_rate, "steps/s", "the ceiling")
+            for label, name in (("PPO, the paper's settings", None), ("PPO, ppo_tuned", "ppo_tuned")):
+                config = load_config("ppo", name, n_envs=n_envs)
+                # the env above has no reward normaliser; quick runs take one short rollout
+                config = dataclasses.replace(config, normalize_reward=False, **({"n_steps": 16} if quick else {}))
+                per_update = config.n_steps * n_envs
+                if per_update % config.batch_size:
+                    config = dataclasses.replace(config, batch_size=per_update)
+                model = build_model("ppo", config, env, False, 0, "cpu", None)
+                start = time.perf_counter()
+                model.learn(per_update if quick else max(per_update, timesteps))
+                rate = model.num_timesteps / (time.perf_counter() - start)
+                report.add(section, label, rate, "steps/s", f"{rate / env_rate:.0%} of the env + world model")
+        finally:
+            env.close()
+        section = "Off-policy gradient steps on [z, h] (batch 256, 1 env)"
+        env = make_training_env(load_config("ppo", None, n_envs=1, vec_env="dummy"), wm_path, 0)
+        try:
+            count = 5 if quick else gradient_steps
+            filled = 30 if quick else 300
+            for algo in ("ddpg", "sac", "tqc"):
+                config = load_config(algo, None, n_envs=1, vec_env="dummy", batch_size=256, learning_starts=filled)
+                model = build_model(algo, dataclasses.replace(config, buffer_size=2_000), env, False, 0, "cpu", None)
+                model.learn(filled)  # random actions into the buffer; learning starts after them
+                start = time.perf_counter()
+                model.train(gradient_steps=count, batch_size=256)
+                ms = 1000 * (time.perf_counter() - start) / count
+                report.add(section, algo.upper(), ms, "ms / gradient step", f"{1000 / ms:.0f} gradient steps/s")
+        finally:
+            env.close()
+
+
+def _train_section(report: BenchReport, quick: bool) -> None:
+    bench_train(report, n_envs=2 if quick else 8, quick=quick)
+
+
 SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {
     "env": _env_section,
     "world-model": _world_model_section,
     "collect": _data_section,
     "vae": _vae_section,
     "dream": _dream_section,
+    "train": _train_section,
 }

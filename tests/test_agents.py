@@ -125,7 +125,10 @@ def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     assert [m.out_features for m in policy.mlp_extractor.policy_net if hasattr(m, "out_features")] == [256, 256]
     assert [m.out_features for m in policy.mlp_extractor.value_net if hasattr(m, "out_features")] == [1024, 1024]
     assert policy.pi_features_extractor.linear[0].in_features == 288
-    assert agent.policy.clip_range(1 - 40 / 200) == pytest.approx(0.1)
+    from stable_baselines3 import PPO
+
+    resumable = PPO.load(out / "model.zip")  # resuming unpickles the schedules; acting (load_agent) does not
+    assert resumable.clip_range(1 - 40 / 200) == pytest.approx(0.1)
 
     # The data-collection contract: wrap a raw env, predict.
     env = agent.wrap_env(make_raw_env(max_episode_steps=5))
@@ -167,8 +170,10 @@ def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_p
     # training episodes end on no progress (the Brownian-free start of PPO rarely finds new tiles in 10 steps)
     lengths = [int(e["length"]) for e in _episodes(out / "episodes.csv")]
     assert lengths and max(lengths) < 50
-    agent = load_agent(out, which="last")
-    assert agent.policy.use_sde and agent.policy.lr_schedule(0.5) == pytest.approx(1.5e-4)
+    from stable_baselines3 import PPO
+
+    model = PPO.load(out / "model.zip")
+    assert model.use_sde and model.lr_schedule(0.5) == pytest.approx(1.5e-4)
     # Resuming restores the reward statistics (their count goes on from the saved run).
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -187,6 +192,31 @@ def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_p
     assert result.lengths[0] == 50
 
 
+@pytest.mark.parametrize(("algo", "pixels"), [("ppo", False), ("ddpg", False), ("sac", False), ("ppo", True)])
+def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_path, monkeypatch):
+    import cloudpickle
+
+    out = tmp_path / algo
+    config = {**SB3_TEST_CONFIG, "eval_episodes": 1, "max_episode_steps": 20}
+    if algo != "ppo":
+        config["learning_starts"] = 10
+    else:
+        config.update(lr_schedule="linear", use_sde=True)
+    source = {"pixels": True} if pixels else {"world_model": wm_path}
+    train_agent(algo, out, **source, config=config, timesteps=40, device="cpu", progress_bar=False)
+    pickled = load_agent(out)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("unpickled while loading an agent to act")
+
+    monkeypatch.setattr(cloudpickle, "loads", refuse)
+    agent = load_agent(out)
+    env = agent.make_env(max_episode_steps=5)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    np.testing.assert_array_equal(agent.predict(obs)[0], pickled.predict(obs)[0])
+
+
 def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_path):
     out = tmp_path / "ddpg"
     config = {**SB3_TEST_CONFIG, "learning_starts": 50}
@@ -196,7 +226,9 @@ def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_p
     assert isinstance(policy.actor, GaussianActor) and isinstance(policy.critic, ActionEmbeddingCritic)
     assert policy.critic.n_critics == 1 and policy.critic.action_net0[0].out_features == 512
     assert policy.critic.qf0[0][0].in_features == 512 + 512
-    assert agent.policy.action_noise is not None
+    from stable_baselines3 import DDPG
+
+    assert DDPG.load(out / "model.zip").action_noise is not None  # kept for resuming; acting leaves it out
 
     obs = torch.as_tensor(np.random.default_rng(0).normal(size=(4, 288)), dtype=torch.float32)
     torch.manual_seed(0)

@@ -30,3 +30,18 @@ def test_bench_dream_section_reports_the_dream_real_ratio():
     assert names == [f"{what}, batch {n}" for n in (1, 16) for what in rows]
     assert all(row.value > 0 for row in report.rows)
     assert "dream / real, batch 16" in report.to_markdown()
+
+
+def test_bench_train_section_reports_ppo_against_the_env_and_gradient_step_costs():
+    report = run_bench(["train"], quick=True)
+    names = [row.name for row in report.rows]
+    assert names == [
+        "env + world model (random actions)",
+        "PPO, the paper's settings",
+        "PPO, ppo_tuned",
+        "DDPG",
+        "SAC",
+        "TQC",
+    ]
+    assert all(row.value > 0 for row in report.rows)
+    assert "of the env + world model" in report.rows[1].note

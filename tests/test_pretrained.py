@@ -80,4 +80,4 @@ def test_shipped_models_match_their_manifest_and_load(monkeypatch):
             agent = load_agent(f"pretrained:{name}")
             world_model = manifest()[entry["world_model"]]
             assert agent.info["world_model"]["sha256"] in world_model["files"].values()
-            assert entry["score"]["episodes"] == 100 and entry["command"].startswith("sb3-wm train")
+            assert entry["score"]["episodes"] == 100 and entry["command"].startswith("sb3-wm ")

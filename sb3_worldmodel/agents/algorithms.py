@@ -184,6 +184,7 @@ def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
         net_arch={"pi": list(config.pi_arch), "qf": list(config.qf_arch)},
         action_embed_dim=config.action_embed_dim,
         stochastic_actor=config.stochastic_actor,
+        n_critics=1,  # what stable_baselines3.DDPG sets itself; written here so that loading can rebuild it
     )
     return {
         "policy": PaperDDPGPolicy,

@@ -16,12 +16,14 @@ The agent folder that ``sb3-wm train`` writes, and :func:`load_agent`, which reb
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
 import sys
 import time
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +32,10 @@ import numpy as np
 import torch
 
 from sb3_worldmodel._version import __version__
+from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.pixels import wrap_pixels
-from sb3_worldmodel.agents.registry import ALGOS, MODEL_FILES, load_policy
+from sb3_worldmodel.agents.registry import ALGOS, MODEL_FILES, acting_objects, load_config, load_policy
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
@@ -149,7 +152,8 @@ def resolve_world_model(info: dict[str, Any], agent_dir: Path, check_hash: bool 
     """
     record = info["world_model"]
     candidates = [agent_dir / record["relpath"]] if record.get("relpath") else []
-    candidates.append(Path(record["path"]))
+    with contextlib.suppress(UserError):
+        candidates.append(resolve_path(record["path"]))  # a path, or a shipped model's pretrained:NAME
     path = next((p.resolve() for p in candidates if p.is_file()), None)
     if path is None:
         raise UserError(f"agent folder '{agent_dir}': its world model '{record['path']}' is missing")
@@ -247,21 +251,43 @@ def load_agent(
         hint = " (no model selection ran yet; use which='last')" if which == "best" else " (training never saved)"
         raise UserError(f"agent folder '{agent_dir}': {model_path.name} is missing{hint}")
     world_model = None
-    policy = load_policy(info["algo"], model_path, device)
     if info["obs"] == OBS_WORLD_MODEL:
         wm_path = resolve_world_model(info, agent_dir, check_hash)
         world_model = load_world_model(wm_path, device)
-        _check_observation_size(agent_dir, model_path, policy, wm_path, world_model.config.obs_size)
+        if info["algo"] in SB3_ALGORITHMS:
+            _check_observation_size(agent_dir, model_path, _saved_observation_size(model_path), wm_path, world_model)
+    custom_objects = None
+    if info["algo"] in SB3_ALGORITHMS:
+        # Acting needs no pickled object of the model file: the spaces come from the env the agent runs on.
+        env = Agent(info, None, world_model).make_env()
+        config = load_config(info["algo"], info["config"], f"agent folder '{agent_dir}': agent.json config")
+        pixels = info["obs"] == OBS_PIXELS
+        custom_objects = acting_objects(info["algo"], config, env.observation_space, env.action_space, pixels)
+        env.close()
+    policy = load_policy(info["algo"], model_path, device, custom_objects)
+    if world_model is not None and info["algo"] not in SB3_ALGORITHMS:
+        _check_observation_size(agent_dir, model_path, getattr(policy, "obs_size", None), wm_path, world_model)
     return Agent(info, policy, world_model, agent_dir, which)
 
 
-def _check_observation_size(agent_dir: Path, model_path: Path, policy: Any, wm_path: Path, wm_obs: int) -> None:
+def _saved_observation_size(model_path: Path) -> int | None:
+    """The observation size an SB3 model file was trained on, from the readable part of its ``data`` JSON."""
+    try:
+        with zipfile.ZipFile(model_path) as archive:
+            shape = json.loads(archive.read("data"))["observation_space"]["shape"]
+        return int(np.prod(shape))
+    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile):
+        return None  # loading the model reports what is wrong with the file
+
+
+def _check_observation_size(
+    agent_dir: Path, model_path: Path, expected: int | None, wm_path: Path, world_model: Any
+) -> None:
     """
     :raises UserError: the policy reads observations of another size than its world model gives (the world-model
         file was replaced by one of other sizes since training)
     """
-    space = getattr(policy, "observation_space", None)
-    expected = getattr(policy, "obs_size", None) if space is None else int(np.prod(space.shape))
+    wm_obs = world_model.config.obs_size
     if expected is not None and expected != wm_obs:
         raise UserError(
             f"agent folder '{agent_dir}': {model_path.name} reads observations of size {expected}, its world model "

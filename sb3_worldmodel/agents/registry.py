@@ -6,9 +6,15 @@ CMA-ES is ours (:mod:`.controller`, :mod:`.cmaes`); the SB3 algorithms come from
 from __future__ import annotations
 
 import importlib.resources
+import json
 import os
+import zipfile
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
+
+import numpy as np
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
@@ -87,12 +93,67 @@ def load_config(
     return load_settings(cls, config, where, algo, **overrides)
 
 
-def load_policy(algo: str, path: Path, device: str = "cpu") -> Any:
-    """The SB3 model or linear controller in one model file."""
+def acting_objects(algo: str, config: AgentConfig, observation_space: Any, action_space: Any, pixels: bool) -> dict:
+    """
+    SB3 ``custom_objects`` that stand in for every pickled entry of a model file, so that loading a model to act
+    unpickles nothing: the spaces and the policy class and kwargs rebuilt from the agent's config, and constant
+    stand-ins for what only training reads (schedules, buffers, noise, episode statistics).
+    """
+    entry = SB3_ALGORITHMS[algo]
+    env = SimpleNamespace(observation_space=observation_space, action_space=action_space)
+    kwargs = entry.make_kwargs(config, env, pixels)
+    policy = kwargs["policy"]
+    if isinstance(policy, str):
+        policy = entry.sb3_class.policy_aliases[policy]
+    return {
+        "policy_class": policy,
+        "policy_kwargs": kwargs["policy_kwargs"],
+        "observation_space": observation_space,
+        "action_space": action_space,
+        "lr_schedule": _constant_zero,
+        "learning_rate": 0.0,
+        "clip_range": _constant_zero,
+        "action_noise": None,
+        "_last_obs": None,
+        "_last_episode_starts": None,
+        "_last_original_obs": None,
+        "ep_info_buffer": None,
+        "ep_success_buffer": None,
+        "rollout_buffer_class": None,
+        "replay_buffer_class": None,
+        "replay_buffer_kwargs": {},
+        "train_freq": TrainFreq(getattr(config, "train_freq", 1), TrainFrequencyUnit.STEP),
+        "target_entropy": -float(np.prod(action_space.shape)),  # SAC/TQC's "auto"
+    }
+
+
+def _pickled_entries(path: Path) -> list[str]:
+    """The entries of an SB3 model file's ``data`` that SB3 would unpickle."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return []  # SB3's own load then reports the damage
+    return [key for key, value in data.items() if isinstance(value, dict) and ":serialized:" in value]
+
+
+def _constant_zero(_progress_remaining: float) -> float:
+    return 0.0
+
+
+def load_policy(algo: str, path: Path, device: str = "cpu", custom_objects: dict | None = None) -> Any:
+    """
+    The SB3 model or linear controller in one model file.
+
+    :param custom_objects: SB3's: entries of the file to replace rather than unpickle (:func:`acting_objects`)
+    """
     check_algo(algo)
     if algo == "cmaes":
         return LinearController.load(path)
+    if custom_objects is not None:
+        # whatever else the file pickled, acting does not read: None rather than unpickled
+        custom_objects = {**dict.fromkeys(_pickled_entries(path)), **custom_objects}
     try:
-        return SB3_ALGORITHMS[algo].sb3_class.load(path, device=device)
+        return SB3_ALGORITHMS[algo].sb3_class.load(path, device=device, custom_objects=custom_objects)
     except Exception as exc:  # SB3 raises many kinds on a damaged zip
         raise UserError(f"model '{path}': not a loadable SB3 {algo.upper()} model ({exc})") from None
