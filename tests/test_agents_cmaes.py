@@ -157,3 +157,22 @@ def test_controller_files_keep_their_squashing(tmp_path):
     with open(tmp_path / "legacy.npz", "wb") as file:  # written before the squashing was recorded
         np.savez(file, weight=weight, bias=bias)
     assert LinearController.load(tmp_path / "legacy.npz").squash == "affine"
+
+
+def test_no_progress_patience_cuts_training_episodes_only(wm_path, tmp_path):
+    from sb3_worldmodel.agents.episodes import AgentSpec, EpisodeRunner
+
+    still = np.zeros(LinearController.n_params(288, 3))  # W = 0, b = 0: no gas, the car stands
+    for patience, length in ((None, 50), (5, 6)):
+        spec = AgentSpec(world_model=wm_path, max_episode_steps=50, no_progress_patience=patience)
+        with EpisodeRunner(spec) as runner:
+            assert runner.run([0], params=[still])[1][0, 0] == length  # the start tile pays, then 5 steps
+
+    out = tmp_path / "cut"
+    config = {**CMAES_TEST_CONFIG, "sigma0": 0.01, "generations": 2, "eval_episodes": 1, "no_progress_patience": 5}
+    train_agent("cmaes", out, wm_path, config=config, workers=0, progress_bar=False)
+    frames = json.loads((out / "agent.json").read_text())["env_frames"]
+    selection = 2 * 50  # two checks of one full 50-step episode each
+    assert selection + 2 * 4 <= frames < selection + 2 * 4 * 50  # 2 generations x 4 candidates, cut short
+    with pytest.raises(UserError, match="no_progress_patience"):
+        train_agent("cmaes", out, wm_path, config={**config, "no_progress_patience": 9}, workers=0, progress_bar=False)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import math
 import os
 import pickle
@@ -169,6 +170,7 @@ def train_cmaes(
             "trials": config.trials,
             "sigma0": config.sigma0,
             "squash": config.squash,
+            "no_progress_patience": config.no_progress_patience,
             "dream": None if dream is None else dream.to_dict(),
             "dream_steps": 0,
         }
@@ -200,6 +202,7 @@ def train_cmaes(
         fast_env=config.fast_env,
         max_episode_steps=config.max_episode_steps,
         squash=config.squash,
+        no_progress_patience=config.no_progress_patience,
     )
     dreaming = (
         contextlib.nullcontext(None)
@@ -208,10 +211,17 @@ def train_cmaes(
     )
     bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     try:
-        with (
-            make_runner(spec, workers, backend=backend, max_workers=config.popsize * config.trials) as runner,
-            dreaming as dreams,
-        ):
+        with contextlib.ExitStack() as stack:
+            runner = stack.enter_context(
+                make_runner(spec, workers, backend=backend, max_workers=config.popsize * config.trials)
+            )
+            dreams = stack.enter_context(dreaming)
+            selector = runner  # model selection plays CarRacing's own episodes, never the training-only cut
+            if config.no_progress_patience is not None:
+                plain = dataclasses.replace(spec, no_progress_patience=None)
+                selector = stack.enter_context(
+                    make_runner(plain, workers, backend=backend, max_workers=config.eval_episodes)
+                )
             for generation in range(start, config.generations):
                 began = time.perf_counter()
                 solutions = es.ask()
@@ -244,7 +254,7 @@ def train_cmaes(
                 for tag, value in zip(("best_return", "mean_return", "worst_return", "sigma"), row[1:], strict=True):
                     tb.add_scalar(f"cmaes/{tag}", value, done)
                 if done % config.eval_every == 0 or done == config.generations:
-                    scores, lengths = runner.run(selection_seeds, params=[mean_controller.params])
+                    scores, lengths = selector.run(selection_seeds, params=[mean_controller.params])
                     scores = scores[0]
                     state["env_frames"] += int(lengths.sum())
                     if scores.mean() > state["best_score"]:
@@ -301,12 +311,14 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
     if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
         raise UserError(f"CMA-ES state '{path}': not a state this sb3-worldmodel wrote")
     state.setdefault("squash", LEGACY_SQUASH)  # a state written before the squashing was a setting
+    state.setdefault("no_progress_patience", None)
     fixed: Sequence[tuple[str, Any]] = (
         ("seed", seed),
         ("popsize", config.popsize),
         ("trials", config.trials),
         ("sigma0", config.sigma0),
         ("squash", config.squash),
+        ("no_progress_patience", config.no_progress_patience),
         ("dream", None if dream is None else dream.to_dict()),
     )
     for key, value in fixed:

@@ -93,6 +93,8 @@ class CMAESConfig(AgentConfig):
     """Initial CMA-ES step size."""
     workers: NonNegative[int] | None = None
     """Worker processes evaluating candidates (None: one per CPU core, at most popsize x trials; 0: in-process)."""
+    no_progress_patience: Positive[int] | None = None
+    """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
     squash: str = "clip_brake"
     """Actions from the controller's outputs: "clip_brake" (World Models': brake = clip(tanh, 0, 1)) or "affine"
     (brake = (tanh + 1) / 2, braking at 0.5 at W = 0); measured in docs/results.md."""

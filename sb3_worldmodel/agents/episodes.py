@@ -112,11 +112,14 @@ class AgentSpec:
 
     squash: str = "clip_brake"
     """How controller tasks' outputs become actions (:data:`~sb3_worldmodel.agents.controller.SQUASHES`)."""
+    no_progress_patience: int | None = None
+    """Controller tasks: end episodes after this many consecutive negative-reward steps (training only)."""
 
     def build(self) -> tuple[Agent | Callable[[np.ndarray], LinearController], gym.Env]:
         """The env, and the agent; for controller tasks, what makes a controller from a task's parameters."""
         if self.world_model is not None:
-            env = WorldModelObsWrapper(make_raw_env(self.fast_env, None, self.max_episode_steps), self.world_model)
+            raw = make_raw_env(self.fast_env, None, self.max_episode_steps, self.no_progress_patience)
+            env = WorldModelObsWrapper(raw, self.world_model)
             sizes = {"obs_size": env.observation_space.shape[0], "action_dim": env.action_space.shape[0]}
             return functools.partial(LinearController.from_params, **sizes, squash=self.squash), env
         agent = load_agent(self.agent_dir, self.which, device="cpu", check_hash=False)
