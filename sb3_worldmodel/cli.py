@@ -20,7 +20,7 @@ from sb3_worldmodel.data.rollouts import RolloutWorkerError
 from sb3_worldmodel.dream import DreamConfig, head_metrics, write_dream_video
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_folder
-from sb3_worldmodel.files import atomic_write, check_output_file
+from sb3_worldmodel.files import atomic_write, check_output_file, shipped_names
 from sb3_worldmodel.models.world_model import WorldModel, init_world_model
 from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
 from sb3_worldmodel.pipeline.config import PRESETS
@@ -250,7 +250,7 @@ def _register_train(subparsers) -> None:
     )
     parser.add_argument("algo", choices=ALGOS, help="algorithm")
     obs = parser.add_mutually_exclusive_group(required=True)
-    obs.add_argument("--wm", metavar="FILE", help="world-model checkpoint: agents read its [z, h] observations")
+    obs.add_argument("--wm", metavar="FILE", help="world-model checkpoint (or pretrained:NAME): agents read its [z, h] observations")
     obs.add_argument(
         "--pixels", action="store_true", help="pixel baseline: 2 stacked 64x64 grayscale frames (SB3 algorithms)"
     )
@@ -272,7 +272,11 @@ def _register_train(subparsers) -> None:
     )
     parser.add_argument("--seed", type=_non_negative_int, default=_default(train_agent, "seed"), help="run seed")
     parser.add_argument(
-        "--config", metavar="FILE", help="YAML config over the paper's defaults (see train/agents/*.yaml)"
+        "--config",
+        metavar="FILE|NAME",
+        help="YAML config over the paper's defaults, or the name of a shipped one (train/agents/NAME.yaml: "
+        + ", ".join(shipped_names("agents"))
+        + ")",
     )
     parser.add_argument(
         "--eval-every",
@@ -411,7 +415,7 @@ def _register_evaluate(subparsers) -> None:
         "Evaluate an agent folder on N fixed seeds (S .. S+N-1): mean ± std, per-episode returns to JSON.",
         _evaluate,
     )
-    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`")
+    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME")
     parser.add_argument(
         "--episodes", type=int, default=_default(evaluate_folder, "episodes"), help="number of episodes"
     )
@@ -459,7 +463,7 @@ def _register_play(subparsers) -> None:
         "predicted next frame (world-model agents), with the running score and the actions.",
         _play,
     )
-    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`")
+    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME")
     parser.add_argument(
         "--video", metavar="FILE", help="write FILE.mp4 or FILE.gif; None: show the episode in a window"
     )
