@@ -250,7 +250,9 @@ def _register_train(subparsers) -> None:
     )
     parser.add_argument("algo", choices=ALGOS, help="algorithm")
     obs = parser.add_mutually_exclusive_group(required=True)
-    obs.add_argument("--wm", metavar="FILE", help="world-model checkpoint (or pretrained:NAME): agents read its [z, h] observations")
+    obs.add_argument(
+        "--wm", metavar="FILE", help="world-model checkpoint (or pretrained:NAME): agents read its [z, h] observations"
+    )
     obs.add_argument(
         "--pixels", action="store_true", help="pixel baseline: 2 stacked 64x64 grayscale frames (SB3 algorithms)"
     )
@@ -415,7 +417,9 @@ def _register_evaluate(subparsers) -> None:
         "Evaluate an agent folder on N fixed seeds (S .. S+N-1): mean ± std, per-episode returns to JSON.",
         _evaluate,
     )
-    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME")
+    parser.add_argument(
+        "agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME"
+    )
     parser.add_argument(
         "--episodes", type=int, default=_default(evaluate_folder, "episodes"), help="number of episodes"
     )
@@ -463,7 +467,9 @@ def _register_play(subparsers) -> None:
         "predicted next frame (world-model agents), with the running score and the actions.",
         _play,
     )
-    parser.add_argument("agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME")
+    parser.add_argument(
+        "agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME"
+    )
     parser.add_argument(
         "--video", metavar="FILE", help="write FILE.mp4 or FILE.gif; None: show the episode in a window"
     )
