@@ -10,11 +10,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.folder import load_agent
 from sb3_worldmodel.agents.registry import ALGOS, SB3_ALGOS
 from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.bench import SECTIONS, run_bench
+from sb3_worldmodel.curves import plot_learning_curves, read_learning_curve
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.data.rollouts import RolloutWorkerError
 from sb3_worldmodel.dream import DreamConfig, head_metrics, write_dream_video
@@ -771,6 +774,41 @@ def _register_report(subparsers) -> None:
     parser.add_argument("run_dir", help="a run folder written by sb3-wm pipeline")
 
 
+def _curves(args: argparse.Namespace) -> None:
+    curves = [read_learning_curve(folder) for folder in args.agent_dirs]
+    if args.out is not None:
+        check_output_file(args.out, "--out")
+        print(f"wrote {plot_learning_curves(curves, args.out, args.threshold)}")
+    for curve in curves:
+        if not curve.steps.size:
+            print(f"{curve.label}: no model-selection check yet")
+            continue
+        best = int(np.argmax(curve.selection_mean))
+        first = curve.first_reaching(args.threshold)
+        reached = "never" if first is None else f"first at {first:,} {curve.unit}"
+        print(
+            f"{curve.label}: best selection mean {curve.selection_mean[best]:.1f} at {int(curve.steps[best]):,} "
+            f"{curve.unit}; >= {args.threshold:g}: {reached}"
+        )
+
+
+def _register_curves(subparsers) -> None:
+    parser = _add(
+        subparsers,
+        "curves",
+        "Learning curves of agent folders (env steps against mean return) and the steps each took to reach a score.",
+        _curves,
+    )
+    parser.add_argument("agent_dirs", nargs="+", metavar="AGENT_DIR", help="agent folders (or pretrained:NAME)")
+    parser.add_argument("--out", metavar="FILE.png", help="write the figure here; None: print the summary only")
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        default=_default(plot_learning_curves, "threshold"),
+        help="the score whose first reaching is reported (and drawn)",
+    )
+
+
 REGISTRARS = [
     _register_init_wm,
     _register_info,
@@ -784,6 +822,7 @@ REGISTRARS = [
     _register_train_mdrnn,
     _register_pipeline,
     _register_report,
+    _register_curves,
 ]
 
 

@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("training",),  # the epoch loop of the VAE and the MDN-RNN
     ("wrappers", "dream"),  # WorldModelObsWrapper, VecWorldModel; the dream envs
     ("agents",),  # agent folders, registry, CMA-ES, SB3 algorithms, pixel baselines, episodes
-    ("evaluate", "play"),  # sb3-wm evaluate, sb3-wm play
+    ("evaluate", "play", "curves"),  # sb3-wm evaluate, play, curves
     ("pipeline",),  # config, stages, report
     ("bench",),  # every benchmark
     ("cli",),  # sb3-wm

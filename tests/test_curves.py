@@ -1,0 +1,53 @@
+"""`sb3-wm curves`: learning curves and steps-to-score, read from real agent folders."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from sb3_worldmodel.agents import train_agent
+from sb3_worldmodel.cli import main
+from sb3_worldmodel.curves import plot_learning_curves, read_learning_curve
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def agents(wm_path, tmp_path_factory):
+    root = tmp_path_factory.mktemp("curves")
+    config = {"max_episode_steps": 20, "eval_episodes": 1, "eval_every": 40, "vec_env": "dummy", "n_envs": 2}
+    config.update(n_steps=20, batch_size=20)
+    train_agent("ppo", root / "ppo", wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+    cmaes = {"max_episode_steps": 20, "eval_episodes": 1, "eval_every": 1, "popsize": 4, "generations": 2}
+    train_agent("cmaes", root / "cmaes", wm_path, config=cmaes, workers=0, progress_bar=False)
+    return root
+
+
+def test_curves_read_the_selection_checks_and_find_the_first_reaching(agents):
+    curve = read_learning_curve(agents / "ppo")
+    with open(agents / "ppo" / "selection.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert curve.unit == "env steps" and list(curve.steps) == [int(row["timesteps"]) for row in rows] == [40, 80, 120]
+    assert list(curve.selection_mean) == pytest.approx([float(row["mean"]) for row in rows])
+    assert curve.train_returns.size == curve.train_steps.size > 0
+    best = curve.selection_mean.max()
+    first = int(curve.steps[list(curve.selection_mean).index(best)])
+    assert curve.first_reaching(best) == first and curve.first_reaching(best + 1) is None
+    cmaes = read_learning_curve(agents / "cmaes")
+    assert cmaes.unit == "generations" and list(cmaes.steps) == [1, 2] and list(cmaes.train_steps) == [1, 2]
+
+
+def test_plot_and_cli_summary(agents, tmp_path, capsys):
+    curves = [read_learning_curve(agents / name) for name in ("ppo", "cmaes")]
+    path = plot_learning_curves(curves, tmp_path / "curves.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    main(
+        ["curves", str(agents / "ppo"), str(agents / "cmaes"), "--threshold", "-1000", "--out", str(tmp_path / "c.png")]
+    )
+    out = capsys.readouterr().out
+    assert "ppo (PPO): best selection mean" in out and ">= -1000: first at 40 env steps" in out
+    assert "cmaes (CMA-ES)" in out and "first at 1 generations" in out
+    with pytest.raises(SystemExit) as exit_info:
+        main(["curves", str(tmp_path)])
+    assert exit_info.value.code == 2
