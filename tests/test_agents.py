@@ -157,6 +157,10 @@ def test_no_progress_termination_ends_a_standing_car():
     # the start tile pays once, then 30 steps of -0.1 end it, well before the 200-step limit
     assert rewards[0] > 0 and len(rewards) == 31
     assert terminated and not truncated and info["no_progress"]
+    penalised = make_raw_env(max_episode_steps=200, no_progress_patience=30, no_progress_penalty=50.0)
+    penalised.reset(seed=0)
+    last = [penalised.step(np.zeros(3, np.float32))[1] for _ in range(31)][-1]
+    assert last == pytest.approx(rewards[-1] - 50.0)
 
 
 def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):

@@ -56,6 +56,8 @@ class SB3AgentConfig(AgentConfig):
     """Train on rewards scaled by a running estimate of the return's std (VecNormalize; observations untouched)."""
     no_progress_patience: Positive[int] | None = None
     """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
+    no_progress_penalty: NonNegative[float] = 0.0
+    """Training episodes only: subtracted from the reward of the step at which no_progress_patience ends one."""
     gamma: Probability = 0.99
     """Discount (not given in the paper; SB3's default)."""
     features_dim: Positive[int] = 512

@@ -98,6 +98,7 @@ def _make_observing_env(
         "fast": config.fast_env,
         "max_episode_steps": config.max_episode_steps,
         "no_progress_patience": config.no_progress_patience,
+        "no_progress_penalty": config.no_progress_penalty,
     }
     if world_model is None:
         return make_vec_env(

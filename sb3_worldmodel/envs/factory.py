@@ -34,6 +34,7 @@ def make_raw_env(
     render_mode: str | None = None,
     max_episode_steps: int | None = None,
     no_progress_patience: int | None = None,
+    no_progress_penalty: float = 0.0,
 ) -> gym.Env:
     """
     A CarRacing-v3 env with raw 96x96x3 frames.
@@ -43,9 +44,10 @@ def make_raw_env(
     :param max_episode_steps: cut episodes after this many steps (None: the env's 1000)
     :param no_progress_patience: training only: end episodes after this many consecutive negative-reward steps
         (:class:`NoProgressTermination`; None: never)
+    :param no_progress_penalty: training only: subtracted from the reward of the step that ends such an episode
     """
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     env = make_car_racing(fast=fast, render_mode=render_mode, **kwargs)
     if no_progress_patience is not None:
-        env = NoProgressTermination(env, no_progress_patience)
+        env = NoProgressTermination(env, no_progress_patience, no_progress_penalty)
     return env
