@@ -81,3 +81,17 @@ def test_shipped_models_match_their_manifest_and_load(monkeypatch):
             world_model = manifest()[entry["world_model"]]
             assert agent.info["world_model"]["sha256"] in world_model["files"].values()
             assert entry["score"]["episodes"] == 100 and entry["command"].startswith("sb3-wm ")
+
+
+@pytest.mark.skipif(not (SHIPPED / "manifest.json").is_file(), reason="no models shipped")
+def test_shipped_agents_play_their_recorded_first_episodes_again(monkeypatch):
+    from sb3_worldmodel.evaluate import evaluate_agent
+
+    monkeypatch.delenv(PRETRAINED_ENV, raising=False)
+    for name, entry in manifest().items():
+        if entry["kind"] != "agent":
+            continue
+        recorded = json.loads((SHIPPED / name / "eval.json").read_text())
+        assert recorded["mean"] == pytest.approx(entry["score"]["mean"])
+        result = evaluate_agent(f"pretrained:{name}", episodes=2, seed=recorded["seeds"][0], workers=0)
+        assert list(result.returns) == pytest.approx(recorded["returns"][:2], abs=1e-6), name
