@@ -24,7 +24,8 @@ sde_sample_freq: 4         # new exploration matrix every 4 steps
 log_std_init: -2.0         # gSDE's small initial noise
 
 normalize_reward: true     # VecNormalize on rewards only (training; evaluation sees CarRacing's own)
-no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile
+no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile ...
+no_progress_penalty: 100.0 # ... with a penalty of 100 on its last step, so that stopping is not a cheap way out
 
 features_dim: 512          # the paper's 512 layer in front of both heads
 pi_arch: [256]
