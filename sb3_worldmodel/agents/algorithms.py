@@ -107,8 +107,26 @@ class DDPGConfig(SB3AgentConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.gradient_steps == 0 or self.gradient_steps < -1:
-            raise UserError(f"gradient_steps must be >= 1, or -1 (one per transition), got {self.gradient_steps}")
+        _check_gradient_steps(self.gradient_steps)
+
+
+def _check_gradient_steps(gradient_steps: int) -> None:
+    if gradient_steps == 0 or gradient_steps < -1:
+        raise UserError(f"gradient_steps must be >= 1, or -1 (one per transition), got {gradient_steps}")
+
+
+def _replay_kwargs(config: DDPGConfig | OffPolicyConfig) -> dict[str, Any]:
+    """The constructor arguments every off-policy algorithm (DDPG, SAC, TQC) takes from its config."""
+    return {
+        "learning_rate": learning_rate(config),
+        "buffer_size": config.buffer_size,
+        "learning_starts": config.learning_starts,
+        "batch_size": config.batch_size,
+        "tau": config.tau,
+        "gamma": config.gamma,
+        "train_freq": config.train_freq,
+        "gradient_steps": config.gradient_steps,
+    }
 
 
 def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool) -> dict[str, Any]:
@@ -188,14 +206,7 @@ def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
     )
     return {
         "policy": PaperDDPGPolicy,
-        "learning_rate": learning_rate(config),
-        "buffer_size": config.buffer_size,
-        "learning_starts": config.learning_starts,
-        "batch_size": config.batch_size,
-        "tau": config.tau,
-        "gamma": config.gamma,
-        "train_freq": config.train_freq,
-        "gradient_steps": config.gradient_steps,
+        **_replay_kwargs(config),
         "action_noise": noise,
         "policy_kwargs": policy_kwargs,
     }
@@ -232,8 +243,7 @@ class OffPolicyConfig(SB3AgentConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.gradient_steps == 0 or self.gradient_steps < -1:
-            raise UserError(f"gradient_steps must be >= 1, or -1 (one per transition), got {self.gradient_steps}")
+        _check_gradient_steps(self.gradient_steps)
         if not self.ent_coef.startswith("auto"):
             try:
                 float(self.ent_coef)
@@ -260,14 +270,7 @@ def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[s
     ent_coef: str | float = config.ent_coef if config.ent_coef.startswith("auto") else float(config.ent_coef)
     kwargs = {
         "policy": "CnnPolicy" if pixels else "MlpPolicy",
-        "learning_rate": learning_rate(config),
-        "buffer_size": config.buffer_size,
-        "learning_starts": config.learning_starts,
-        "batch_size": config.batch_size,
-        "tau": config.tau,
-        "gamma": config.gamma,
-        "train_freq": config.train_freq,
-        "gradient_steps": config.gradient_steps,
+        **_replay_kwargs(config),
         "ent_coef": ent_coef,
         "use_sde": config.use_sde,
         "sde_sample_freq": config.sde_sample_freq,

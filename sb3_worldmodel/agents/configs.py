@@ -28,6 +28,8 @@ class AgentConfig:
     """Cut training and selection episodes after this many steps (None: CarRacing's 1000). For tests."""
     fast_env: bool = True
     """Run the fast pixel-identical CarRacing-v3 (False: gymnasium's own, `--stock-env`)."""
+    no_progress_patience: Positive[int] | None = None
+    """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
 
     def __post_init__(self) -> None:
         validate(self, f"{type(self).__name__}")
@@ -54,8 +56,6 @@ class SB3AgentConfig(AgentConfig):
     """"constant", or "linear": from learning_rate down to 0 at the last timestep."""
     normalize_reward: bool = False
     """Train on rewards scaled by a running estimate of the return's std (VecNormalize; observations untouched)."""
-    no_progress_patience: Positive[int] | None = None
-    """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
     no_progress_penalty: NonNegative[float] = 0.0
     """Training episodes only: subtracted from the reward of the step at which no_progress_patience ends one."""
     gamma: Probability = 0.99
@@ -95,8 +95,6 @@ class CMAESConfig(AgentConfig):
     """Initial CMA-ES step size."""
     workers: NonNegative[int] | None = None
     """Worker processes evaluating candidates (None: one per CPU core, at most popsize x trials; 0: in-process)."""
-    no_progress_patience: Positive[int] | None = None
-    """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
     squash: str = "clip_brake"
     """Actions from the controller's outputs: "clip_brake" (World Models': brake = clip(tanh, 0, 1)) or "affine"
     (brake = (tanh + 1) / 2, braking at 0.5 at W = 0); measured in docs/results.md."""

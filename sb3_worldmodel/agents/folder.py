@@ -23,7 +23,6 @@ import os
 import sys
 import time
 import warnings
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,14 @@ from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.pixels import wrap_pixels
-from sb3_worldmodel.agents.registry import ALGOS, MODEL_FILES, acting_objects, load_config, load_policy
+from sb3_worldmodel.agents.registry import (
+    ALGOS,
+    MODEL_FILES,
+    acting_objects,
+    load_config,
+    load_policy,
+    saved_model_data,
+)
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
@@ -273,10 +279,8 @@ def load_agent(
 def _saved_observation_size(model_path: Path) -> int | None:
     """The observation size an SB3 model file was trained on, from the readable part of its ``data`` JSON."""
     try:
-        with zipfile.ZipFile(model_path) as archive:
-            shape = json.loads(archive.read("data"))["observation_space"]["shape"]
-        return int(np.prod(shape))
-    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile):
+        return int(np.prod(saved_model_data(model_path)["observation_space"]["shape"]))
+    except (KeyError, TypeError, ValueError):
         return None  # loading the model reports what is wrong with the file
 
 

@@ -127,14 +127,17 @@ def acting_objects(algo: str, config: AgentConfig, observation_space: Any, actio
     }
 
 
-def _pickled_entries(path: Path) -> list[str]:
-    """The entries of an SB3 model file's ``data`` that SB3 would unpickle."""
+def saved_model_data(path: Path) -> dict[str, Any]:
+    """
+    The readable JSON of an SB3 model file's ``data`` member, read without unpickling anything; empty when the
+    file is damaged (SB3's own load then reports what is wrong).
+    """
     try:
         with zipfile.ZipFile(path) as archive:
             data = json.loads(archive.read("data"))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile):
-        return []  # SB3's own load then reports the damage
-    return [key for key, value in data.items() if isinstance(value, dict) and ":serialized:" in value]
+        return {}
+    return data if isinstance(data, dict) else {}
 
 
 def _constant_zero(_progress_remaining: float) -> float:
@@ -152,7 +155,10 @@ def load_policy(algo: str, path: Path, device: str = "cpu", custom_objects: dict
         return LinearController.load(path)
     if custom_objects is not None:
         # whatever else the file pickled, acting does not read: None rather than unpickled
-        custom_objects = {**dict.fromkeys(_pickled_entries(path)), **custom_objects}
+        pickled = [
+            key for key, value in saved_model_data(path).items() if isinstance(value, dict) and ":serialized:" in value
+        ]
+        custom_objects = {**dict.fromkeys(pickled), **custom_objects}
     try:
         return SB3_ALGORITHMS[algo].sb3_class.load(path, device=device, custom_objects=custom_objects)
     except Exception as exc:  # SB3 raises many kinds on a damaged zip
