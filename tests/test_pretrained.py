@@ -64,6 +64,16 @@ def test_cli_evaluates_a_pretrained_agent_by_name(shelf, tmp_path):
     assert "tiny-cmaes" in out.stdout
 
 
+def test_collect_takes_a_pretrained_agent_by_name(shelf, tmp_path):
+    from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
+    from sb3_worldmodel.data.rollouts import read_manifest
+
+    out = tmp_path / "rollouts"
+    config = CollectConfig(str(out), rollouts=1, workers=1, policy="pretrained:tiny-cmaes", max_steps=5, progress=False)
+    assert collect_rollouts(config, load_policy=load_agent).collected == 1
+    assert next(iter(read_manifest(out).values()))["policy"] == str((shelf / "tiny-cmaes").resolve())
+
+
 def manifest() -> dict:
     return json.loads((SHIPPED / "manifest.json").read_text())
 

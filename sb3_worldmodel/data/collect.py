@@ -47,7 +47,7 @@ from sb3_worldmodel.data.rollouts import (
 )
 from sb3_worldmodel.envs.factory import make_car_racing
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write, check_output_dir
+from sb3_worldmodel.files import atomic_write, check_output_dir, resolve_path
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 
@@ -423,9 +423,9 @@ def _validate_collect(config: CollectConfig, load_policy: PolicyLoader | None) -
     if config.policy == "brownian":
         policy, noise = "brownian", BROWNIAN_SIGMA if config.noise is None else config.noise
     else:
-        agent_dir = Path(config.policy)
+        agent_dir = resolve_path(config.policy)
         if not agent_dir.is_dir():
-            raise UserError(f"--policy '{config.policy}': neither 'brownian' nor an agent folder")
+            raise UserError(f"--policy '{config.policy}': neither 'brownian' nor an agent folder (or pretrained:NAME)")
         policy, noise = str(agent_dir.resolve()), 0.0 if config.noise is None else config.noise
         _load_policy(load_policy, policy)  # fail here, with a clear message, rather than in every worker
     return policy, noise, max(1, config.workers or available_cpus())
