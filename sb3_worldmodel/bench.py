@@ -533,8 +533,49 @@ def bench_train(
             env.close()
 
 
+def bench_cmaes(
+    report: BenchReport, popsize: int = 16, max_steps: int = 300, batches: Sequence[int] = (1, 4, 8, 16)
+) -> None:
+    """
+    CMA-ES training speed per core: one generation of ``popsize`` candidates (random controllers near W = 0) on one
+    track, ``max_steps``-step episodes, in this process on one torch thread, as one worker plays its share, with
+    the candidates played one at a time or ``batch`` at a time in lock-step (:mod:`sb3_worldmodel.agents.lockstep`).
+    """
+    from sb3_worldmodel.agents.controller import LinearController
+    from sb3_worldmodel.agents.episodes import AgentSpec, EpisodeRunner
+
+    section = f"CMA-ES generation of {popsize} candidates, one core ({max_steps}-step episodes)"
+    params = np.random.default_rng(0).normal(0, 0.1, (popsize, LinearController.n_params()))
+    with tempfile.TemporaryDirectory() as tmp:
+        wm_path = Path(tmp) / "world_model.pt"
+        init_world_model(0).save(wm_path)
+        base = None
+        for batch in batches:
+            spec = AgentSpec(world_model=str(wm_path), max_episode_steps=max_steps, batch_episodes=batch)
+            with EpisodeRunner(spec) as runner:
+                runner.run([TRAIN_BENCH_SEED], params=params[:1])  # warm-up: envs built, track code loaded
+
+                def generation(runner=runner) -> int:
+                    return int(runner.run([TRAIN_BENCH_SEED], params=params)[1].sum())
+
+                rate = _best_rate(generation, 2)
+            base = base or rate
+            label = "one at a time" if batch == 1 else f"{batch} in lock-step"
+            report.add(section, label, rate, "env steps/s", f"{rate / base:.2f}x one at a time")
+
+
+TRAIN_BENCH_SEED = 2_000_000
+
+
 def _train_section(report: BenchReport, quick: bool) -> None:
     bench_train(report, n_envs=2 if quick else 8, quick=quick)
+
+
+def _cmaes_section(report: BenchReport, quick: bool) -> None:
+    if quick:
+        bench_cmaes(report, popsize=4, max_steps=20, batches=(1, 4))
+    else:
+        bench_cmaes(report)
 
 
 SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {
@@ -544,4 +585,5 @@ SECTIONS: dict[str, Callable[[BenchReport, bool], None]] = {
     "vae": _vae_section,
     "dream": _dream_section,
     "train": _train_section,
+    "cmaes": _cmaes_section,
 }

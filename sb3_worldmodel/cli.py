@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from sb3_worldmodel._version import __version__
+from sb3_worldmodel.agents.configs import CMAESConfig
 from sb3_worldmodel.agents.folder import load_agent
 from sb3_worldmodel.agents.registry import ALGOS, SB3_ALGOS
 from sb3_worldmodel.agents.train import train_agent
@@ -191,6 +192,7 @@ def _train(args: argparse.Namespace) -> None:
         "generations": ("cmaes",),
         "popsize": ("cmaes",),
         "trials": ("cmaes",),
+        "batch_episodes": ("cmaes",),
         "workers": ("cmaes",),
         "backend": ("cmaes",),
         "ray_address": ("cmaes",),
@@ -210,6 +212,7 @@ def _train(args: argparse.Namespace) -> None:
             "eval_episodes",
             "popsize",
             "trials",
+            "batch_episodes",
             "workers",
         )
     }
@@ -313,6 +316,14 @@ def _register_train(subparsers) -> None:
         "--popsize", type=positive_int, help="cmaes: candidates per generation; None: the config's (paper: 16)"
     )
     parser.add_argument("--trials", type=positive_int, help="cmaes: episodes per candidate; None: the config's (1)")
+    parser.add_argument(
+        "--batch-episodes",
+        type=positive_int,
+        metavar="B",
+        help="cmaes: episodes a worker plays in lock-step, one batched world-model call per step (1: one at a "
+        "time); results depend on B, never on --workers; None: the config's "
+        f"({_default(CMAESConfig, 'batch_episodes')})",
+    )
     parser.add_argument(
         "--workers",
         type=_non_negative_int,

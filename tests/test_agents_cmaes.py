@@ -127,6 +127,17 @@ def test_cmaes_refuses_to_resume_with_other_settings(wm_path, tmp_path):
         train_agent(
             "cmaes", tmp_path / "run", wm_path, config=config, generations=2, popsize=3, workers=0, progress_bar=False
         )
+    with pytest.raises(UserError, match="batch_episodes 8, not 2; rerun with the same batch_episodes"):
+        train_agent(
+            "cmaes",
+            tmp_path / "run",
+            wm_path,
+            config=config,
+            generations=2,
+            batch_episodes=2,
+            workers=0,
+            progress_bar=False,
+        )
     with pytest.raises(UserError, match="holds a cmaes agent on world_model, not ppo"):
         train_agent("ppo", tmp_path / "run", wm_path, config={"vec_env": "dummy"}, progress_bar=False)
 

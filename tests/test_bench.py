@@ -45,3 +45,9 @@ def test_bench_train_section_reports_ppo_against_the_env_and_gradient_step_costs
     ]
     assert all(row.value > 0 for row in report.rows)
     assert "of the env + world model" in report.rows[1].note
+
+
+def test_bench_cmaes_section_compares_lockstep_batches_with_one_at_a_time():
+    report = run_bench(["cmaes"], quick=True)
+    assert [row.name for row in report.rows] == ["one at a time", "4 in lock-step"]
+    assert all(row.value > 0 for row in report.rows) and report.rows[0].note == "1.00x one at a time"

@@ -78,10 +78,14 @@ def _resolve_workers(config: CMAESConfig, backend: BackendConfig | None = None) 
             raise UserError(f"--workers must be >= 1 with --backend {backend.name}, got {config.workers}")
         return config.workers  # None: one Ray actor per cluster CPU, resolved once connected
     if config.workers is None:
-        return max(1, min(available_cpus(), config.popsize * config.trials))
+        return max(1, min(available_cpus(), _batches(config.popsize * config.trials, config)))
     if config.workers < 0:
         raise UserError(f"--workers must be >= 0, got {config.workers}")
     return config.workers
+
+
+def _batches(episodes: int, config: CMAESConfig) -> int:
+    return -(-episodes // config.batch_episodes)
 
 
 def _append_csv(path: Path, header: list[str], row: list[Any]) -> None:
@@ -171,6 +175,7 @@ def train_cmaes(
             "sigma0": config.sigma0,
             "squash": config.squash,
             "no_progress_patience": config.no_progress_patience,
+            "batch_episodes": config.batch_episodes,
             "dream": None if dream is None else dream.to_dict(),
             "dream_steps": 0,
         }
@@ -203,6 +208,7 @@ def train_cmaes(
         max_episode_steps=config.max_episode_steps,
         squash=config.squash,
         no_progress_patience=config.no_progress_patience,
+        batch_episodes=config.batch_episodes,
     )
     dreaming = (
         contextlib.nullcontext(None)
@@ -213,14 +219,16 @@ def train_cmaes(
     try:
         with contextlib.ExitStack() as stack:
             runner = stack.enter_context(
-                make_runner(spec, workers, backend=backend, max_workers=config.popsize * config.trials)
+                make_runner(
+                    spec, workers, backend=backend, max_workers=_batches(config.popsize * config.trials, config)
+                )
             )
             dreams = stack.enter_context(dreaming)
             selector = runner  # model selection plays CarRacing's own episodes, never the training-only cut
             if config.no_progress_patience is not None:
                 plain = dataclasses.replace(spec, no_progress_patience=None)
                 selector = stack.enter_context(
-                    make_runner(plain, workers, backend=backend, max_workers=config.eval_episodes)
+                    make_runner(plain, workers, backend=backend, max_workers=_batches(config.eval_episodes, config))
                 )
             for generation in range(start, config.generations):
                 began = time.perf_counter()
@@ -312,6 +320,7 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
         raise UserError(f"CMA-ES state '{path}': not a state this sb3-worldmodel wrote")
     state.setdefault("squash", LEGACY_SQUASH)  # a state written before the squashing was a setting
     state.setdefault("no_progress_patience", None)
+    state.setdefault("batch_episodes", 1)  # written before episodes were batched
     fixed: Sequence[tuple[str, Any]] = (
         ("seed", seed),
         ("popsize", config.popsize),
@@ -319,6 +328,7 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
         ("sigma0", config.sigma0),
         ("squash", config.squash),
         ("no_progress_patience", config.no_progress_patience),
+        ("batch_episodes", config.batch_episodes),
         ("dream", None if dream is None else dream.to_dict()),
     )
     for key, value in fixed:

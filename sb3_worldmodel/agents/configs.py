@@ -98,6 +98,9 @@ class CMAESConfig(AgentConfig):
     squash: str = "clip_brake"
     """Actions from the controller's outputs: "clip_brake" (World Models': brake = clip(tanh, 0, 1)) or "affine"
     (brake = (tanh + 1) / 2, braking at 0.5 at W = 0); measured in docs/results.md."""
+    batch_episodes: Positive[int] = 8
+    """Episodes a worker plays in lock-step, with one batched world-model call per step (1: one at a time).
+    Results depend on it (float rounding), never on ``workers``; more batches than workers keep cores busy."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

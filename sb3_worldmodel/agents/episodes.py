@@ -29,11 +29,12 @@ import torch
 
 from sb3_worldmodel.agents.controller import LinearController
 from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent
+from sb3_worldmodel.agents.lockstep import LockstepEpisodes, batch_slices
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, default_workers
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
-from sb3_worldmodel.wrappers import WorldModelObsWrapper
+from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
 
 
 class Step(NamedTuple):
@@ -113,15 +114,26 @@ class AgentSpec:
     squash: str = "clip_brake"
     """How controller tasks' outputs become actions (:data:`~sb3_worldmodel.agents.controller.SQUASHES`)."""
     no_progress_patience: int | None = None
-    """Controller tasks: end episodes after this many consecutive negative-reward steps (training only)."""
+    """Controller tasks: end episodes after this many steps without a new tile (training only)."""
+    batch_episodes: int = 1
+    """Controller tasks: play up to this many episodes in lock-step with one batched world-model call per step
+    (:mod:`~sb3_worldmodel.agents.lockstep`); results depend on it, never on the number of workers."""
 
-    def build(self) -> tuple[Agent | Callable[[np.ndarray], LinearController], gym.Env]:
-        """The env, and the agent; for controller tasks, what makes a controller from a task's parameters."""
+    def build(self) -> tuple[Agent | Callable[[np.ndarray], LinearController], gym.Env | LockstepEpisodes]:
+        """
+        The env, and the agent; for controller tasks, what makes a controller from a task's parameters, and the
+        wrapped env (``batch_episodes`` 1) or the lock-step player.
+        """
         if self.world_model is not None:
-            raw = make_raw_env(self.fast_env, None, self.max_episode_steps, self.no_progress_patience)
-            env = WorldModelObsWrapper(raw, self.world_model)
-            sizes = {"obs_size": env.observation_space.shape[0], "action_dim": env.action_space.shape[0]}
-            return functools.partial(LinearController.from_params, **sizes, squash=self.squash), env
+            make_env = functools.partial(
+                make_raw_env, self.fast_env, None, self.max_episode_steps, self.no_progress_patience
+            )
+            world_model = load_world_model(self.world_model)
+            sizes = {"obs_size": world_model.config.obs_size, "action_dim": world_model.config.action_dim}
+            controller = functools.partial(LinearController.from_params, **sizes, squash=self.squash)
+            if self.batch_episodes > 1:
+                return controller, LockstepEpisodes(world_model, make_env)
+            return controller, WorldModelObsWrapper(make_env(), world_model)
         agent = load_agent(self.agent_dir, self.which, device="cpu", check_hash=False)
         return agent, agent.make_env(max_episode_steps=self.max_episode_steps)
 
@@ -132,6 +144,14 @@ def _episode(
     seed, deterministic, params = task
     policy = agent if params is None else agent(params)
     return run_episode(policy, env, seed, deterministic)
+
+
+def _play(state: tuple[Any, gym.Env | LockstepEpisodes], batch: Sequence[EpisodeTask]) -> list[tuple[float, int]]:
+    """The episodes of one batch: in lock-step where the state has a lock-step player, else one by one."""
+    agent, env = state
+    if isinstance(env, LockstepEpisodes):
+        return env.play([agent(params) for _, _, params in batch], [seed for seed, _, _ in batch])
+    return [_episode(agent, env, task) for task in batch]
 
 
 EpisodeTask = tuple[int, bool, "np.ndarray | None"]
@@ -150,6 +170,15 @@ def episode_tasks(
     tasks = [(int(seed), deterministic, p) for p in plist for seed in seeds]
     shape = (len(seeds),) if params is None else (len(plist), len(seeds))
     return tasks, shape
+
+
+def task_batches(count: int, spec: Agent | AgentSpec) -> list[slice]:
+    """
+    The batches of ``count`` tasks: controller tasks in groups of at most ``spec.batch_episodes`` (a function of
+    the task count alone, so of no worker count), agent episodes one by one.
+    """
+    size = spec.batch_episodes if isinstance(spec, AgentSpec) and spec.world_model is not None else 1
+    return batch_slices(count, size)
 
 
 def stack_results(results: Sequence[tuple[float, int]], shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -190,6 +219,10 @@ def _worker_episode(task: tuple[int, bool, np.ndarray | None]) -> tuple[float, i
     return _episode(_worker_state["agent"], _worker_state["env"], task)
 
 
+def _worker_batch(batch: list[EpisodeTask]) -> list[tuple[float, int]]:
+    return _play((_worker_state["agent"], _worker_state["env"]), batch)
+
+
 @contextlib.contextmanager
 def like_a_worker() -> Iterator[None]:
     """In-process episodes compute like a worker's (one torch thread) and leave the caller's RNG untouched."""
@@ -216,9 +249,10 @@ class EpisodeRunner:
         if workers < 0:
             raise UserError(f"workers must be >= 0, got {workers}")
         self.workers = workers
+        self._spec = agent
         self._pool = None
         self._agent: Agent | None = None
-        self._env: gym.Env | None = None
+        self._env: gym.Env | LockstepEpisodes | None = None
         if isinstance(agent, Agent):
             if workers > 0:
                 raise ValueError("EpisodeRunner: an in-memory Agent runs in-process; pass workers=0 or an AgentSpec")
@@ -242,17 +276,18 @@ class EpisodeRunner:
         :return: returns and lengths, shape (len(seeds),), or (len(params), len(seeds)) with ``params``
         """
         tasks, shape = episode_tasks(seeds, deterministic, params)
+        batches = [tasks[part] for part in task_batches(len(tasks), self._spec)]
         if self._pool is not None:
             try:
-                results = list(self._pool.map(_worker_episode, tasks))
+                done = list(self._pool.map(_worker_batch, batches))
             except BrokenProcessPool as exc:
                 raise RuntimeError(
                     "an evaluation worker process died (see its error above); rerun with workers=0 to debug"
                 ) from exc
         else:
             with like_a_worker():
-                results = [_episode(self._agent, self._env, task) for task in tasks]
-        return stack_results(results, shape)
+                done = [_play((self._agent, self._env), batch) for batch in batches]
+        return stack_results([result for batch in done for result in batch], shape)
 
     def run_each(self, seeds: Sequence[int], deterministic: bool = True) -> Iterator[tuple[int, float, int]]:
         """The agent on every seed, one (seed, return, length) as each episode ends (in no fixed order)."""
@@ -337,6 +372,20 @@ def _state_episode(state: tuple[Agent | None, gym.Env], task: EpisodeTask) -> tu
     return _episode(agent, env, task)
 
 
+def _state_item(state: tuple[Any, gym.Env | LockstepEpisodes], item: Any) -> Any:
+    """One Ray work item: a batch of tasks (``run``) or one agent episode (``run_each``)."""
+    return _play(state, item) if isinstance(item, list) else _state_episode(state, item)
+
+
+def _batch_name(part: slice, tasks: list[EpisodeTask], trials: int, candidates: bool) -> str:
+    def one(i: int) -> str:
+        seed = tasks[i][0]
+        return f"candidate {i // trials} on episode seed {seed}" if candidates else f"episode seed {seed}"
+
+    last = part.stop - 1
+    return one(part.start) if last == part.start else f"{one(part.start)} .. {one(last)}"
+
+
 class RayEpisodeRunner:
     """
     :class:`EpisodeRunner` on Ray actors: same ``run``, same results.
@@ -358,7 +407,8 @@ class RayEpisodeRunner:
         )
         from sb3_worldmodel.parallel.ray import RayWorkers
 
-        self.pool: RayWorkers | None = RayWorkers(spec.build, _state_episode, workers, backend, max_workers)
+        self._spec = spec
+        self.pool: RayWorkers | None = RayWorkers(spec.build, _state_item, workers, backend, max_workers)
         self.workers = self.pool.workers
 
     def run(
@@ -370,14 +420,13 @@ class RayEpisodeRunner:
         :return: returns and lengths, shape (len(seeds),), or (len(params), len(seeds)) with ``params``
         """
         tasks, shape = episode_tasks(seeds, deterministic, params)
-        if params is None:
-            names = [f"episode seed {seed}" for seed, _, _ in tasks]
-        else:
-            names = [f"candidate {i // len(seeds)} on episode seed {seed}" for i, (seed, _, _) in enumerate(tasks)]
-        results: list[Any] = [None] * len(tasks)
-        for index, result in self.pool.imap_unordered(tasks, names):
-            results[index] = result
-        return stack_results(results, shape)
+        parts = task_batches(len(tasks), self._spec)
+        batches = [tasks[part] for part in parts]
+        names = [_batch_name(part, tasks, len(seeds), params is not None) for part in parts]
+        done: list[Any] = [None] * len(batches)
+        for index, result in self.pool.imap_unordered(batches, names):
+            done[index] = result
+        return stack_results([result for batch in done for result in batch], shape)
 
     def run_each(self, seeds: Sequence[int], deterministic: bool = True) -> Iterator[tuple[int, float, int]]:
         """The agent on every seed, one (seed, return, length) as each episode ends (in no fixed order)."""

@@ -9,7 +9,9 @@ popsize: 16                # "population size of 16 instead of 64" (to match the
 trials: 1                  # episodes per candidate, fitness = mean return (Ha & Schmidhuber: 16); all candidates
                            # of a generation play the same tracks, seeded from (run seed, generation)
 sigma0: 0.1                # initial step size; the ES starts from W = 0, b = 0
-workers: null              # worker processes scoring candidates (null: one per core, at most popsize x trials)
+workers: null              # worker processes scoring candidates (null: one per core, at most one per batch)
+batch_episodes: 8          # episodes a worker plays in lock-step, one batched world-model call per step
+                           # (1: one at a time); results depend on it, never on the workers
 
 eval_every: 10             # model selection: every 10 generations the distribution mean plays ...
 eval_episodes: 10          # ... 10 fixed test episodes (seeds 900000 .. 900009); the best is best_model.npz
