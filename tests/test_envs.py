@@ -64,6 +64,21 @@ def test_pixel_identity_random_actions(seed):
     assert len(_assert_same_rollouts(seed, 300)) == 300
 
 
+def test_envs_of_one_thread_share_render_surfaces_without_mixing_frames():
+    """Interleaved fast envs (one canvas for the thread) give each its own rollout's frames, and the stock ones."""
+    alone = [_rollout(STOCK_ENV_ID, seed, 60, policy="weave")[0] for seed in (4, 5)]
+    envs = [gym.make(FAST_ENV_ID) for _ in alone]
+    together = [[env.reset(seed=seed)[0]] for env, seed in zip(envs, (4, 5), strict=True)]
+    for i in range(60):
+        for env, frames in zip(envs, together, strict=True):
+            frames.append(env.step(np.array([0.4 * np.sin(i / 30.0), 1.0, 0.0], dtype=np.float32))[0])
+    for env in envs:
+        env.close()
+    assert envs[0].unwrapped._surfaces()[0] is envs[1].unwrapped._surfaces()[0]
+    for ours, stock in zip(together, alone, strict=True):
+        assert len(ours) == len(stock) and all(np.array_equal(a, b) for a, b in zip(ours, stock, strict=True))
+
+
 def test_pixel_identity_full_episode():
     # Full throttle: runs off the track and over the grass until the TimeLimit (or until it leaves the playfield).
     transitions = _assert_same_rollouts(3, 1000, policy="throttle")

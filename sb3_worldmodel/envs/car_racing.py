@@ -11,6 +11,8 @@ pygame calls with the same arguments wherever they can change a pixel of the fra
   ``gfxdraw.filled_polygon`` would write) and with numpy rather than SDL, whose streaming stores evict the
   canvas from the cache just before all the drawing reads it back;
 * skips the canvas rows that the HUD's black bar overwrites, and flips into a persistent surface;
+* shares that surface and the canvas among the envs of a thread (every frame redraws both whole), so that many
+  envs in one process (lock-step CMA-ES, a DummyVecEnv) keep one 6 MB working set in cache, not 6 MB each;
 * caches the font, the rendered score text per value, the grass geometry and the road geometry.
 
 Importing this module registers ``"sb3_worldmodel/CarRacingFast-v3"`` with Gymnasium.
@@ -21,6 +23,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
+import threading
 import warnings
 
 import gymnasium as gym
@@ -78,6 +81,7 @@ _WINDOW_H = _cr.WINDOW_H
 # i.e. rows [0, 5h) of the canvas, so what lands only there needs no drawing. h = H / 40. (A clip rect would
 # not do: SDL_gfx clips antialiased lines before rasterizing them, which changes the pixels they produce.)
 _CANVAS_TOP = int(5 * _WINDOW_H / 40.0)
+_THREAD_SURFACES = threading.local()  # FastCarRacing._surfaces
 # A polygon whose float bounding box stays this many pixels away from the drawable area cannot touch it:
 # gfxdraw truncates coordinates (< 1 px) and its antialiased edges reach 1 px beyond the edge.
 _CULL_MARGIN = 4.0
@@ -270,8 +274,6 @@ class FastCarRacing(CarRacing):
                 f"sb3_worldmodel: numpy does not reproduce pygame-ce {pygame.version.ver}'s Vector2 rotation "
                 "bit for bit; FastCarRacing falls back to stock CarRacing rendering (slower, same frames)."
             )
-        self._canvas: pygame.Surface | None = None
-        self._frame: pygame.Surface | None = None
         self._font: pygame.font.Font | None = None
         self._score_cache: dict[str, tuple[pygame.Surface, pygame.Rect]] = {}
         self._bg_key: bytes | None = None
@@ -321,6 +323,15 @@ class FastCarRacing(CarRacing):
         return cached
 
     # ---- rendering ---------------------------------------------------------------------------------------------
+    @staticmethod
+    def _surfaces() -> tuple[pygame.Surface, pygame.Surface]:
+        """This thread's canvas and flipped frame, shared by its envs: a frame never reads the previous one."""
+        pair = getattr(_THREAD_SURFACES, "pair", None)
+        if pair is None:
+            canvas = pygame.Surface((_WINDOW_W, _WINDOW_H))
+            pair = _THREAD_SURFACES.pair = (canvas, pygame.Surface((_WINDOW_W, _WINDOW_H), 0, canvas))
+        return pair
+
     def _render(self, mode: str):
         if not self._fast_render:
             return super()._render(mode)
@@ -339,9 +350,7 @@ class FastCarRacing(CarRacing):
         if "t" not in self.__dict__:
             return  # reset() not called yet
 
-        if self._canvas is None:
-            self._canvas = pygame.Surface((_WINDOW_W, _WINDOW_H))
-        canvas = self._canvas
+        canvas, frame = self._surfaces()
 
         assert self.car is not None
         angle = -self.car.hull.angle
@@ -356,13 +365,11 @@ class FastCarRacing(CarRacing):
 
         # Same pixels as pygame.transform.flip(canvas, False, True), without allocating 3 MB per frame; the
         # bottom rows are left out as the HUD's black bar covers them.
-        if self._frame is None:
-            self._frame = pygame.Surface((_WINDOW_W, _WINDOW_H), 0, canvas)
         src = pygame.surfarray.pixels2d(canvas)
-        dst = pygame.surfarray.pixels2d(self._frame)
+        dst = pygame.surfarray.pixels2d(frame)
         dst[:, : _WINDOW_H - _CANVAS_TOP] = src[:, _WINDOW_H - 1 : _CANVAS_TOP - 1 : -1]
         del src, dst  # unlock the surfaces
-        self.surf = self._frame
+        self.surf = frame
 
         self._render_indicators(_WINDOW_W, _WINDOW_H)
         text, text_rect = self._score_text(f"{self.reward:04.0f}")
