@@ -196,6 +196,37 @@ def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_p
     assert result.lengths[0] == 50
 
 
+def test_action_repeat_steps_the_env_k_times_and_sums_the_rewards(wm_path):
+    from sb3_worldmodel.envs import ActionRepeat
+    from sb3_worldmodel.wrappers import WorldModelObsWrapper
+
+    action = np.array([0.3, 0.5, 0.0], np.float32)
+    single = WorldModelObsWrapper(make_raw_env(max_episode_steps=7), wm_path)
+    single.reset(seed=4)
+    steps = [single.step(action) for _ in range(7)]
+    repeated = ActionRepeat(WorldModelObsWrapper(make_raw_env(max_episode_steps=7), wm_path), 3)
+    repeated.reset(seed=4)
+    outcomes = [repeated.step(action) for _ in range(3)]  # 3 + 3 frames, then 1 before the 7-frame limit
+    assert [o[4]["frames"] for o in outcomes] == [3, 3, 1] and outcomes[-1][3] and not outcomes[1][3]
+    for (obs, reward, *_), end in zip(outcomes, (3, 6, 7), strict=True):
+        np.testing.assert_array_equal(obs, steps[end - 1][0])  # the world model read every frame
+        assert reward == pytest.approx(sum(float(r) for _, r, *_ in steps[end - 3 if end < 7 else 6 : end]))
+
+
+def test_ppo_with_action_repeat_trains_counts_frames_and_evaluates_with_it(wm_path, tmp_path):
+    out = tmp_path / "ppo_repeat"
+    config = {**SB3_TEST_CONFIG, "n_steps": 30, "batch_size": 30, "timesteps": 60, "eval_every": 60}
+    train_agent("ppo", out, wm_path, config={**config, "action_repeat": 2}, device="cpu", progress_bar=False)
+    info = json.loads((out / "agent.json").read_text())
+    assert info["action_repeat"] == 2 and info["progress"]["timesteps"] == 60
+    assert info["progress"]["train_frames"] == 120  # 60 decisions of 2 frames (50-frame episodes: no repeat cut)
+    assert info["env_frames"] == 120 + info["progress"]["eval_frames"]
+    assert [int(e["length"]) for e in _episodes(out / "episodes.csv")] == [50] * 2  # Monitor counts frames
+    result = evaluate_agent(out, episodes=1, workers=0, max_episode_steps=51)
+    assert result.lengths[0] == 51  # frames: 25 repeats of 2, then 1 before the limit
+    assert load_agent(out).make_env().__class__.__name__ == "ActionRepeat"
+
+
 @pytest.mark.parametrize(("algo", "pixels"), [("ppo", False), ("ddpg", False), ("sac", False), ("ppo", True)])
 def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_path, monkeypatch):
     import cloudpickle

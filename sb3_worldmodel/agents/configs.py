@@ -58,6 +58,10 @@ class SB3AgentConfig(AgentConfig):
     """Train on rewards scaled by a running estimate of the return's std (VecNormalize; observations untouched)."""
     no_progress_penalty: NonNegative[float] = 0.0
     """Training episodes only: subtracted from the reward of the step at which no_progress_patience ends one."""
+    action_repeat: Positive[int] = 1
+    """Env steps per decision: each action is applied this many times and the rewards summed, in training,
+    selection and evaluation alike (the world model still reads every frame). Timesteps count decisions;
+    ``env_frames`` in agent.json counts frames."""
     gamma: Probability = 0.99
     """Discount (not given in the paper; SB3's default)."""
     features_dim: Positive[int] = 512

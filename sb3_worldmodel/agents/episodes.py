@@ -49,7 +49,7 @@ class Step(NamedTuple):
     episode_return: float
     """The return so far, this step's reward included."""
     length: int
-    """Steps so far, this one included."""
+    """Env frames so far, this step's included."""
 
 
 def run_episode(
@@ -68,7 +68,7 @@ def run_episode(
     :param seed: episode seed (also seeds torch, for stochastic policies)
     :param on_frame: called with ``env.render()`` after the reset and after every step (videos)
     :param on_step: called after every step with its :class:`Step` (``sb3-wm play``)
-    :return: (return, length)
+    :return: (return, length in env frames)
     """
     observation, _ = env.reset(seed=seed)
     torch.manual_seed(seed)
@@ -80,9 +80,9 @@ def run_episode(
         action, state = policy.predict(
             observation, state=state, episode_start=episode_start, deterministic=deterministic
         )
-        next_observation, reward, terminated, truncated, _ = env.step(action)
+        next_observation, reward, terminated, truncated, info = env.step(action)
         total += float(reward)
-        length += 1
+        length += info.get("frames", 1)  # env frames: an action repeat takes several per step
         episode_start = np.zeros((1,), dtype=bool)
         if on_frame is not None:
             on_frame(env.render())

@@ -43,6 +43,7 @@ from sb3_worldmodel.agents.registry import (
     saved_model_data,
 )
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
+from sb3_worldmodel.envs.repeat import ActionRepeat
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
@@ -114,6 +115,7 @@ def new_agent_info(
         "pixels": None,
         "env_id": env_id(config.fast_env),
         "fast_env": config.fast_env,
+        "action_repeat": getattr(config, "action_repeat", 1),
         "config": config.to_dict(),
         "seed": seed,
         "seeds": {
@@ -215,11 +217,14 @@ class Agent:
         return self.wrap_env(raw)
 
     def wrap_env(self, env: gym.Env) -> gym.Env:
-        """Apply the observation wrappers the agent was trained with to a raw CarRacing env."""
+        """Apply the observation wrappers (and action repeat) the agent was trained with to a raw CarRacing env."""
         if self.obs_mode == OBS_WORLD_MODEL:
-            return WorldModelObsWrapper(env, self.world_model)
-        pixels = self.info["pixels"]
-        return wrap_pixels(env, pixels["image_size"], pixels["frame_stack"], pixels["interpolation"])
+            env = WorldModelObsWrapper(env, self.world_model)
+        else:
+            pixels = self.info["pixels"]
+            env = wrap_pixels(env, pixels["image_size"], pixels["frame_stack"], pixels["interpolation"])
+        repeat = self.info.get("action_repeat", 1)  # agent folders written before action repeat have none
+        return ActionRepeat(env, repeat) if repeat > 1 else env
 
     def predict(
         self,

@@ -12,6 +12,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -33,11 +34,12 @@ from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.dream import DreamConfig, WorldModelDreamVecEnv
 from sb3_worldmodel.envs.factory import make_raw_env
+from sb3_worldmodel.envs.repeat import ActionRepeat
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, write_json
 from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
-from sb3_worldmodel.wrappers import VecWorldModel, load_world_model
+from sb3_worldmodel.wrappers import VecWorldModel, WorldModelObsWrapper, load_world_model
 
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 VEC_NORMALIZE_FILE = "vec_normalize.pkl"
@@ -107,11 +109,36 @@ def _make_observing_env(
             seed=seed,
             env_kwargs=env_kwargs,
             vec_env_cls=vec_env_cls,
-            wrapper_class=wrap_pixels,
-            wrapper_kwargs={"image_size": config.image_size, "frame_stack": config.frame_stack},
+            wrapper_class=_pixels_with_repeat,
+            wrapper_kwargs={
+                "image_size": config.image_size,
+                "frame_stack": config.frame_stack,
+                "repeat": config.action_repeat,
+            },
+        )
+    if config.action_repeat > 1:
+        # The world model reads every frame, so it runs inside each env, before the repeat (one frame at a time).
+        wrapper_kwargs = {"world_model": str(world_model), "repeat": config.action_repeat}
+        return make_vec_env(
+            _raw_env,
+            config.n_envs,
+            seed=seed,
+            env_kwargs=env_kwargs,
+            vec_env_cls=vec_env_cls,
+            wrapper_class=_world_model_with_repeat,
+            wrapper_kwargs=wrapper_kwargs,
         )
     venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
     return VecWorldModel(venv, world_model, device=device)
+
+
+def _world_model_with_repeat(env: gym.Env, world_model: str, repeat: int) -> gym.Env:
+    return ActionRepeat(WorldModelObsWrapper(env, world_model), repeat)
+
+
+def _pixels_with_repeat(env: gym.Env, image_size: int, frame_stack: int, repeat: int) -> gym.Env:
+    env = wrap_pixels(env, image_size, frame_stack)
+    return ActionRepeat(env, repeat) if repeat > 1 else env
 
 
 def _restore_vec_normalize(stats: Path, env):
@@ -151,6 +178,8 @@ def train_sb3(
     dream: DreamConfig | None = None,
 ) -> Path:
     pixels = world_model is None
+    if dream is not None and config.action_repeat > 1:
+        raise UserError(f"action_repeat {config.action_repeat}: not with --dream, whose steps are one frame each")
     torch_device = resolve_device(device)
     previous = check_resume(out_dir, algo, world_model)
     dream_settings = None if dream is None else dream.to_dict()
@@ -212,7 +241,7 @@ def train_sb3(
     # dreamt and only the dreams' fresh first frames (this process's) are real
     eval_frames = int(info["progress"].get("eval_frames", 0))
     if dream is None:
-        info["env_frames"] = int(model.num_timesteps) + eval_frames
+        info["env_frames"] = int(info["progress"].get("train_frames", model.num_timesteps)) + eval_frames
     else:
         info["dream_steps"] = int(model.num_timesteps)
         info["env_frames"] = eval_frames + int(env.get_attr("real_frames")[0])
@@ -293,7 +322,10 @@ class ModelSelectionCallback(BaseCallback):
         self.config = config
         self.seeds = list(info["seeds"]["selection"])
         self.best_score = -math.inf if best_score is None else float(best_score)
-        self.eval_frames = int(info.get("progress", {}).get("eval_frames", 0))
+        progress = info.get("progress", {})
+        self.eval_frames = int(progress.get("eval_frames", 0))
+        # env frames of training: decisions x the action repeat, less the repeats cut short by an episode's end
+        self.train_frames = int(progress.get("train_frames", progress.get("timesteps", 0)))
         self._next_eval = 0
         self._last_eval = -1
         self._agent: Agent | None = None
@@ -313,6 +345,7 @@ class ModelSelectionCallback(BaseCallback):
             self._agent = Agent(self.info, self.model, world_model, self.agent_dir, "current")
 
     def _on_step(self) -> bool:
+        self.train_frames += sum(info.get("frames", 1) for info in self.locals["infos"])
         if self.num_timesteps >= self._next_eval:
             self._select()
             while self._next_eval <= self.num_timesteps:
@@ -357,6 +390,7 @@ class ModelSelectionCallback(BaseCallback):
             "timesteps": int(self.num_timesteps),
             "best_score": self.best_score,
             "eval_frames": self.eval_frames,
+            "train_frames": self.train_frames,
         }
         if improved:
             progress["best_timesteps"] = int(self.num_timesteps)

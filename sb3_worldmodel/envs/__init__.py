@@ -16,9 +16,11 @@ from sb3_worldmodel.envs.car_racing import (
     resolve_env_id,
 )
 from sb3_worldmodel.envs.factory import env_id, make_car_racing, make_raw_env
+from sb3_worldmodel.envs.repeat import ActionRepeat
 from sb3_worldmodel.envs.shaping import NoProgressTermination
 
 __all__ = [
+    "ActionRepeat",
     "CAR_RACING_SOURCE_SHA256",
     "DEFAULT_ENV_ID",
     "FAST_ENV_ID",
