@@ -82,6 +82,16 @@ def test_train_vae_resumes(vae_path, data_dir):
     assert len(_csv_rows(resumed_copy.with_name("resumed.csv"))) == 2
 
 
+def test_a_seed_gives_the_same_vae_weights_at_equal_torch_threads(vae_path, data_dir, tmp_path):
+    """The reproducibility the pipeline offers: equal seed and thread count, equal weights (the provenance differs)."""
+    twin = tmp_path / "twin.pt"
+    main(["train-vae", "--data", str(data_dir), "--out", str(twin), "--epochs", "1", "--batch-size", "50"])
+    (ours, content), (theirs, _) = load_vae(vae_path), load_vae(twin)
+    assert content["provenance"]["torch_threads"] == torch.get_num_threads()
+    for name, tensor in ours.state_dict().items():
+        assert torch.equal(theirs.state_dict()[name], tensor), name
+
+
 def test_train_mdrnn_gives_a_world_model_the_wrapper_loads(wm_out, vae_path):
     model = WorldModel.load(wm_out)
     assert model.provenance["trained"] and model.provenance["vae"]["sha256"] == file_sha256(vae_path)

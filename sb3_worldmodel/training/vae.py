@@ -204,6 +204,7 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
         "train_config": dataclasses.asdict(config),
         "device": str(device),
         "torch": str(torch.__version__),
+        "torch_threads": torch.get_num_threads(),  # the weights are bit-reproducible for a seed at equal threads
     }
 
     def no_data() -> str:
