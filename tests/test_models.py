@@ -108,6 +108,19 @@ def test_save_load_gives_identical_outputs(tmp_path, car_frames):
     assert isinstance(torch.load(path, weights_only=True), dict)
 
 
+def test_half_precision_checkpoints_are_half_the_size_and_load_as_float32(tmp_path, car_frames):
+    model = init_world_model(seed=3)
+    model.save(tmp_path / "full.pt")
+    model.save(tmp_path / "half.pt", half=True)
+    ratio = (tmp_path / "half.pt").stat().st_size / (tmp_path / "full.pt").stat().st_size
+    assert 0.45 < ratio < 0.55
+    loaded = WorldModel.load(tmp_path / "half.pt")
+    assert loaded.provenance["stored_as"] == "float16"
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    z, z_half = model.encode(car_frames[:4]), loaded.encode(car_frames[:4])
+    assert not torch.equal(z, z_half) and torch.allclose(z, z_half, atol=1e-2)
+
+
 def test_checkpoints_get_the_mode_of_a_plain_file(tmp_path):
     init_world_model().save(tmp_path / "wm.pt")
     (tmp_path / "plain").write_text("")

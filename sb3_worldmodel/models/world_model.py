@@ -93,18 +93,28 @@ class WorldModel(nn.Module):
         action = torch.as_tensor(action, dtype=torch.float32, device=self.device).reshape(z.shape[0], -1)
         return self.mdrnn.step(z, action, state)
 
-    def save(self, path: str | os.PathLike, provenance: dict[str, Any] | None = None) -> None:
-        """Write the whole model (config, weights, provenance) to one file, atomically."""
+    def save(self, path: str | os.PathLike, provenance: dict[str, Any] | None = None, half: bool = False) -> None:
+        """
+        Write the whole model (config, weights, provenance) to one file, atomically.
+
+        :param half: store the weights as float16 (half the size, e.g. for shipping); they load back into
+            float32 modules, so observations differ by the rounding (about 1e-3 in z): score agents again on it
+        """
         if provenance is not None:
             self.provenance = dict(provenance)
+
+        def weights(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+            state = module.state_dict()
+            return {k: v.half() if half and v.is_floating_point() else v for k, v in state.items()}
+
         save_checkpoint(
             path,
             "world_model",
             {
                 "config": self.config.to_dict(),
-                "vae": self.vae.state_dict(),
-                "mdrnn": self.mdrnn.state_dict(),
-                "provenance": self.provenance,
+                "vae": weights(self.vae),
+                "mdrnn": weights(self.mdrnn),
+                "provenance": {**self.provenance, **({"stored_as": "float16"} if half else {})},
             },
         )
 
