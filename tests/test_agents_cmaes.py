@@ -121,11 +121,11 @@ def test_cmaes_parallel_run_equals_resumed_serial_run(wm_path, tmp_path):
 
 
 def test_cmaes_refuses_to_resume_with_other_settings(wm_path, tmp_path):
-    config = {**CMAES_TEST_CONFIG, "popsize": 2, "eval_episodes": 1}
+    config = {**CMAES_TEST_CONFIG, "popsize": 3, "eval_episodes": 1}
     train_agent("cmaes", tmp_path / "run", wm_path, config=config, generations=1, workers=0, progress_bar=False)
-    with pytest.raises(UserError, match="popsize 2, not 3; rerun with the same popsize"):
+    with pytest.raises(UserError, match="popsize 3, not 4; rerun with the same popsize"):
         train_agent(
-            "cmaes", tmp_path / "run", wm_path, config=config, generations=2, popsize=3, workers=0, progress_bar=False
+            "cmaes", tmp_path / "run", wm_path, config=config, generations=2, popsize=4, workers=0, progress_bar=False
         )
     with pytest.raises(UserError, match="batch_episodes 8, not 2; rerun with the same batch_episodes"):
         train_agent(
@@ -142,6 +142,11 @@ def test_cmaes_refuses_to_resume_with_other_settings(wm_path, tmp_path):
         train_agent("ppo", tmp_path / "run", wm_path, config={"vec_env": "dummy"}, progress_bar=False)
 
 
+def test_cmaes_refuses_two_candidates_which_pycma_cannot_run(wm_path, tmp_path):
+    with pytest.raises(UserError, match="cmaes needs popsize >= 3"):
+        train_agent("cmaes", tmp_path / "run", wm_path, config=CMAES_TEST_CONFIG, popsize=2, progress_bar=False)
+
+
 def test_cmaes_needs_a_world_model(tmp_path):
     with pytest.raises(UserError, match="cmaes needs --wm"):
         train_agent("cmaes", tmp_path / "run", pixels=True)
@@ -149,13 +154,13 @@ def test_cmaes_needs_a_world_model(tmp_path):
 
 def test_cli_train(wm_path, tmp_path, capsys):
     config = tmp_path / "cmaes.yaml"
-    config.write_text("algo: cmaes\npopsize: 2\nsigma0: 1.0\neval_episodes: 1\n")
+    config.write_text("algo: cmaes\npopsize: 3\nsigma0: 1.0\neval_episodes: 1\n")
     out = tmp_path / "agent"
     argv = ["train", "cmaes", "--wm", wm_path, "--out", str(out), "--config", str(config), "--generations", "1"]
     cli.main([*argv, "--workers", "0", "--max-steps", "20", "--seed", "3", "--no-progress"])
     assert f"sb3-wm evaluate {out}" in capsys.readouterr().out
     info = json.loads((out / "agent.json").read_text())
-    assert info["seed"] == 3 and info["config"]["popsize"] == 2 and info["config"]["max_episode_steps"] == 20
+    assert info["seed"] == 3 and info["config"]["popsize"] == 3 and info["config"]["max_episode_steps"] == 20
     assert info["config"]["generations"] == 1 and info["status"] == "done"
 
 

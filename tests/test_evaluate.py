@@ -35,7 +35,7 @@ def cmaes_dir(tmp_path_factory):
     """A tiny CMA-ES agent with its own world-model file (the hash test changes it)."""
     root = tmp_path_factory.mktemp("cmaes")
     init_world_model(seed=0).save(root / "world_model.pt")
-    config = {"max_episode_steps": 20, "eval_episodes": 1, "popsize": 2, "sigma0": 1.0}
+    config = {"max_episode_steps": 20, "eval_episodes": 1, "popsize": 3, "sigma0": 1.0}
     train_agent("cmaes", root / "agent", root / "world_model.pt", config=config, generations=1, workers=0)
     return root / "agent"
 

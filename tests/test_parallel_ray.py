@@ -191,7 +191,7 @@ def test_collect_on_ray_equals_process_backend(tmp_path):
 
 def test_cli_flags(wm_path, tmp_path, capsys):
     agent = tmp_path / "agent"
-    argv = ["train", "cmaes", "--wm", wm_path, "--out", str(agent), "--generations", "1", "--popsize", "2"]
+    argv = ["train", "cmaes", "--wm", wm_path, "--out", str(agent), "--generations", "1", "--popsize", "3"]
     cli.main(
         [*argv, "--max-steps", "20", "--backend", "ray", "--workers", "2", "--task-timeout", "60", "--no-progress"]
     )

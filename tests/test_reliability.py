@@ -29,7 +29,7 @@ ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 TRAIN_FLAGS = ["--epochs", "1", "--no-progress", "--no-tensorboard"]
 MDRNN_FLAGS = [*TRAIN_FLAGS, "--seq-len", "8"]
 EVAL_FLAGS = ["--episodes", "1", "--max-steps", "5", "--workers", "0"]
-CMAES_FLAGS = ["--generations", "1", "--popsize", "2", "--max-steps", "5", "--workers", "0", "--no-progress"]
+CMAES_FLAGS = ["--generations", "1", "--popsize", "3", "--max-steps", "5", "--workers", "0", "--no-progress"]
 SB3_FLAGS = ["--timesteps", "8", "--n-envs", "1", "--max-steps", "5", "--no-progress"]
 
 
@@ -70,7 +70,7 @@ def world(tmp_path_factory, one_torch_thread) -> dict[str, str]:
     init_world_model(0).save(wm)
     agent = root / "agent"
     train_agent(
-        "cmaes", agent, world_model=wm, generations=1, popsize=2, eval_every=1, eval_episodes=1,
+        "cmaes", agent, world_model=wm, generations=1, popsize=3, eval_every=1, eval_episodes=1,
         max_episode_steps=5, workers=0, progress_bar=False,
     )  # fmt: skip
     paths = {"root": root, "data": data, "vae": vae, "wm": wm, "agent": agent}

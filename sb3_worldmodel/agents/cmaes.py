@@ -142,9 +142,10 @@ def train_cmaes(
 
     config = config or CMAESConfig()
     out = Path(out_dir)
-    if config.popsize < 2 or config.trials < 1 or config.generations < 1 or config.sigma0 <= 0:
+    # pycma fails from the second generation on with 2 candidates (its step-size injection needs more)
+    if config.popsize < 3 or config.trials < 1 or config.generations < 1 or config.sigma0 <= 0:
         raise UserError(
-            "cmaes needs popsize >= 2, trials >= 1, generations >= 1 and sigma0 > 0; got "
+            "cmaes needs popsize >= 3, trials >= 1, generations >= 1 and sigma0 > 0; got "
             f"{config.popsize}, {config.trials}, {config.generations}, {config.sigma0}"
         )
     workers = _resolve_workers(config, backend)
