@@ -417,6 +417,7 @@ def _evaluate(args: argparse.Namespace) -> None:
             which=args.which,
             max_episode_steps=args.max_steps,
             backend=_backend(args),
+            progress_bar=not args.no_progress,
         )
     print(f"{args.agent_dir} ({result.extra['algo']}, {result.extra['obs']}, {args.which}): {result.summary()}")
     print(f"wrote {path}")
@@ -463,6 +464,7 @@ def _register_evaluate(subparsers) -> None:
         "--max-steps", type=positive_int, metavar="T", help="cut episodes after T steps; None: CarRacing's 1000"
     )
     _add_backend_flags(parser, "episodes")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _play(args: argparse.Namespace) -> None:

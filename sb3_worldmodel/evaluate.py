@@ -206,6 +206,7 @@ def evaluate_folder(
     which: str = "best",
     max_episode_steps: int | None = None,
     backend: BackendConfig | None = None,
+    progress_bar: bool = True,
 ) -> tuple[EvalResult, Path]:
     """
     ``sb3-wm evaluate``: evaluate an agent folder, write the per-episode returns to JSON (atomically) and
@@ -214,6 +215,7 @@ def evaluate_folder(
     :param out: JSON file (default ``agent_dir/eval.json``)
     :param video_dir: write mp4s of the first ``video_episodes`` episodes there
     :param backend: where the episodes run (None: local processes); videos are always recorded in this process
+    :param progress_bar: show episodes done and the mean so far
     :return: the result and the JSON path
     """
     seeds = evaluation_seeds(episodes, seed)
@@ -233,7 +235,19 @@ def evaluate_folder(
         "deterministic": deterministic,
         "max_episode_steps": max_episode_steps,
     }
+    from tqdm.auto import tqdm
+
     progress = EvalProgress(progress_path(out_path), identity)
+    known = progress.read()
+    bar = tqdm(total=len(seeds), initial=len(known), desc="evaluate", unit="ep", disable=not progress_bar)
+    returns = [r for r, _ in known.values()]
+
+    def episode_done(episode_seed: int, episode_return: float, length: int) -> None:
+        progress.add(episode_seed, episode_return, length)
+        returns.append(episode_return)
+        bar.update(1)
+        bar.set_postfix(mean=f"{np.mean(returns):.1f}", last=f"{episode_return:.1f}")
+
     try:
         result = evaluate_agent(
             agent,
@@ -242,10 +256,11 @@ def evaluate_folder(
             deterministic=deterministic,
             max_episode_steps=max_episode_steps,
             backend=backend,
-            known=progress.read(),
-            on_episode=progress.add,
+            known=known,
+            on_episode=episode_done,
         )
     finally:
+        bar.close()
         progress.close()
     if agent.world_model is not None:
         wm_path = resolve_world_model(agent.info, Path(agent_dir), check_hash=False)

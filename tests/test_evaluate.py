@@ -66,8 +66,9 @@ def test_cli_writes_json_and_video(cmaes_dir, tmp_path, capsys):
     cli.main(
         ["evaluate", str(cmaes_dir), "--episodes", "2", "--workers", "0", "--max-steps", "15", "--video", str(videos)]
     )
-    out = capsys.readouterr().out
-    assert "±" in out and "min" in out and "max" in out
+    captured = capsys.readouterr()
+    assert "±" in captured.out and "min" in captured.out and "max" in captured.out
+    assert "evaluate: 100%" in captured.err and "2/2" in captured.err  # the progress bar, episodes done
     data = json.loads((cmaes_dir / "eval.json").read_text())
     assert data["seeds"] == [1_000_000, 1_000_001] and len(data["returns"]) == 2 and data["lengths"] == [15, 15]
     assert data["algo"] == "cmaes" and data["mean"] == pytest.approx(np.mean(data["returns"]))
@@ -123,8 +124,10 @@ def test_bad_inputs(cmaes_dir, wm_path, tmp_path, capsys):
 def test_moved_run_folder_and_changed_world_model(cmaes_dir, tmp_path, capsys):
     moved = tmp_path / "moved"
     shutil.copytree(cmaes_dir.parent, moved)  # the agent finds the world model by its relative path
-    cli.main(["evaluate", str(moved / "agent"), "--episodes", "1", "--workers", "0", "--max-steps", "5"])
-    assert "warning" not in capsys.readouterr().err
+    cli.main(
+        ["evaluate", str(moved / "agent"), "--episodes", "1", "--workers", "0", "--max-steps", "5", "--no-progress"]
+    )
+    assert capsys.readouterr().err == ""  # no warning, and no progress bar
     init_world_model(seed=1).save(moved / "world_model.pt")  # same shapes, other weights: another hash
     cli.main(["evaluate", str(moved / "agent"), "--episodes", "1", "--workers", "0", "--max-steps", "5"])
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]

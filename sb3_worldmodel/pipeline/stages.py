@@ -185,6 +185,7 @@ class Pipeline:
                 workers=self.config.workers,
                 max_episode_steps=self.config.eval_max_episode_steps,
                 backend=self.config.backend_config(),
+                progress_bar=self.progress,
             )
             return int(sum(result.lengths)), f"{result.summary()} -> {path}"
 
