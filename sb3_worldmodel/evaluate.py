@@ -20,6 +20,7 @@ import numpy as np
 
 from sb3_worldmodel.agents.episodes import (
     AgentSpec,
+    check_workers,
     evaluation_seeds,
     like_a_worker,
     make_runner,
@@ -237,6 +238,7 @@ def evaluate_folder(
     }
     from tqdm.auto import tqdm
 
+    check_workers(workers, backend)  # before the progress bar: a bad flag is one line, no bar above it
     progress = EvalProgress(progress_path(out_path), identity)
     known = progress.read()
     bar = tqdm(total=len(seeds), initial=len(known), desc="evaluate", unit="ep", disable=not progress_bar)

@@ -329,6 +329,16 @@ class EpisodeRunner:
         self.close()
 
 
+def check_workers(workers: int | None, backend: BackendConfig | None) -> None:
+    """
+    :raises UserError: a worker count the backend cannot run (negative; 0, which means in-process, on Ray)
+    """
+    if workers is not None and workers < 0:
+        raise UserError(f"--workers must be >= 0, got {workers}")
+    if backend is not None and backend.name != "process" and workers == 0:
+        raise UserError(f"--workers {workers} runs in-process; with --backend ray give --workers >= 1 or leave it out")
+
+
 def make_runner(
     agent: Agent | AgentSpec,
     workers: int | None = 0,
@@ -351,8 +361,7 @@ def make_runner(
         if workers is None:
             workers = default_workers(max_workers or available_cpus())
         return EpisodeRunner(agent, workers, max_episode_steps)
-    if workers is not None and workers < 1:
-        raise UserError(f"--workers {workers} runs in-process; with --backend ray give --workers >= 1 or leave it out")
+    check_workers(workers, backend)
     if not isinstance(agent, AgentSpec):
         raise ValueError("make_runner: Ray workers load the agent from its folder; pass an AgentSpec")
     return RayEpisodeRunner(agent, workers, backend, max_workers)
