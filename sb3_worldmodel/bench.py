@@ -562,6 +562,36 @@ def bench_cmaes(
             base = base or rate
             label = "one at a time" if batch == 1 else f"{batch} in lock-step"
             report.add(section, label, rate, "env steps/s", f"{rate / base:.2f}x one at a time")
+    bench_interleaved_envs(report, max(batches), steps=max(20, max_steps // 3))
+
+
+def bench_interleaved_envs(report: BenchReport, count: int, steps: int = 100) -> None:
+    """
+    Fast-env step time with ``count`` envs stepped in turn (as a lock-step worker steps them) against one env:
+    what the render surfaces shared by a thread's envs keep in cache.
+    """
+    from sb3_worldmodel.envs.factory import make_raw_env
+
+    section = f"Fast CarRacing, {count} envs stepped in turn on one core"
+    action = np.array([0.0, 0.5, 0.0], dtype=np.float32)
+    per_step = {}
+    for n in (1, count):
+        envs = [make_raw_env() for _ in range(n)]
+        for i, env in enumerate(envs):
+            env.reset(seed=TRAIN_BENCH_SEED + i)
+
+        def steps_in_turn(envs=envs) -> int:
+            for _ in range(steps):
+                for env in envs:
+                    env.step(action)
+            return steps * len(envs)
+
+        steps_in_turn()  # past the zoom-in of the first frames
+        per_step[n] = 1000 / _best_rate(steps_in_turn, 3)
+        for env in envs:
+            env.close()
+    report.add(section, "1 env", per_step[1], "ms / step", "")
+    report.add(section, f"{count} envs in turn", per_step[count], "ms / step", f"{per_step[count] / per_step[1]:.2f}x")
 
 
 TRAIN_BENCH_SEED = 2_000_000

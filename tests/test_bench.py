@@ -49,5 +49,5 @@ def test_bench_train_section_reports_ppo_against_the_env_and_gradient_step_costs
 
 def test_bench_cmaes_section_compares_lockstep_batches_with_one_at_a_time():
     report = run_bench(["cmaes"], quick=True)
-    assert [row.name for row in report.rows] == ["one at a time", "4 in lock-step"]
+    assert [row.name for row in report.rows] == ["one at a time", "4 in lock-step", "1 env", "4 envs in turn"]
     assert all(row.value > 0 for row in report.rows) and report.rows[0].note == "1.00x one at a time"

@@ -36,6 +36,7 @@ from sb3_worldmodel.agents.folder import (
     read_agent_info,
     truncate_csv,
 )
+from sb3_worldmodel.agents.lockstep import batch_slices
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
@@ -85,7 +86,8 @@ def _resolve_workers(config: CMAESConfig, backend: BackendConfig | None = None) 
 
 
 def _batches(episodes: int, config: CMAESConfig) -> int:
-    return -(-episodes // config.batch_episodes)
+    """How many lock-step batches a runner splits ``episodes`` into: the most workers it can keep busy."""
+    return len(batch_slices(episodes, config.batch_episodes))
 
 
 def _append_csv(path: Path, header: list[str], row: list[Any]) -> None:

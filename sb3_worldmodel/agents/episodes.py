@@ -246,8 +246,7 @@ class EpisodeRunner:
     """
 
     def __init__(self, agent: Agent | AgentSpec, workers: int = 0, max_episode_steps: int | None = None) -> None:
-        if workers < 0:
-            raise UserError(f"workers must be >= 0, got {workers}")
+        check_workers(workers, None)
         self.workers = workers
         self._spec = agent
         self._pool = None
@@ -376,16 +375,6 @@ def evaluation_seeds(episodes: int, seed: int = EVAL_SEED) -> list[int]:
     return list(range(seed, seed + episodes))
 
 
-def _state_episode(state: tuple[Agent | None, gym.Env], task: EpisodeTask) -> tuple[float, int]:
-    agent, env = state
-    return _episode(agent, env, task)
-
-
-def _state_item(state: tuple[Any, gym.Env | LockstepEpisodes], item: Any) -> Any:
-    """One Ray work item: a batch of tasks (``run``) or one agent episode (``run_each``)."""
-    return _play(state, item) if isinstance(item, list) else _state_episode(state, item)
-
-
 def _batch_name(part: slice, tasks: list[EpisodeTask], trials: int, candidates: bool) -> str:
     def one(i: int) -> str:
         seed = tasks[i][0]
@@ -417,7 +406,7 @@ class RayEpisodeRunner:
         from sb3_worldmodel.parallel.ray import RayWorkers
 
         self._spec = spec
-        self.pool: RayWorkers | None = RayWorkers(spec.build, _state_item, workers, backend, max_workers)
+        self.pool: RayWorkers | None = RayWorkers(spec.build, _play, workers, backend, max_workers)
         self.workers = self.pool.workers
 
     def run(
@@ -441,7 +430,7 @@ class RayEpisodeRunner:
         """The agent on every seed, one (seed, return, length) as each episode ends (in no fixed order)."""
         tasks, _ = episode_tasks(seeds, deterministic)
         names = [f"episode seed {seed}" for seed, _, _ in tasks]
-        for index, (episode_return, length) in self.pool.imap_unordered(tasks, names):
+        for index, [(episode_return, length)] in self.pool.imap_unordered([[task] for task in tasks], names):
             yield tasks[index][0], episode_return, length
 
     def close(self) -> None:

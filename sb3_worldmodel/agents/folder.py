@@ -43,7 +43,7 @@ from sb3_worldmodel.agents.registry import (
     saved_model_data,
 )
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
-from sb3_worldmodel.envs.repeat import ActionRepeat
+from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
@@ -223,8 +223,7 @@ class Agent:
         else:
             pixels = self.info["pixels"]
             env = wrap_pixels(env, pixels["image_size"], pixels["frame_stack"], pixels["interpolation"])
-        repeat = self.info.get("action_repeat", 1)  # agent folders written before action repeat have none
-        return ActionRepeat(env, repeat) if repeat > 1 else env
+        return repeat_actions(env, self.info.get("action_repeat", 1))  # older agent folders record none
 
     def predict(
         self,

@@ -34,7 +34,7 @@ from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.dream import DreamConfig, WorldModelDreamVecEnv
 from sb3_worldmodel.envs.factory import make_raw_env
-from sb3_worldmodel.envs.repeat import ActionRepeat
+from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, write_json
 from sb3_worldmodel.models.device import resolve_device
@@ -102,43 +102,31 @@ def _make_observing_env(
         "no_progress_patience": config.no_progress_patience,
         "no_progress_penalty": config.no_progress_penalty,
     }
-    if world_model is None:
-        return make_vec_env(
-            _raw_env,
-            config.n_envs,
-            seed=seed,
-            env_kwargs=env_kwargs,
-            vec_env_cls=vec_env_cls,
-            wrapper_class=_pixels_with_repeat,
-            wrapper_kwargs={
-                "image_size": config.image_size,
-                "frame_stack": config.frame_stack,
-                "repeat": config.action_repeat,
-            },
-        )
-    if config.action_repeat > 1:
-        # The world model reads every frame, so it runs inside each env, before the repeat (one frame at a time).
-        wrapper_kwargs = {"world_model": str(world_model), "repeat": config.action_repeat}
-        return make_vec_env(
-            _raw_env,
-            config.n_envs,
-            seed=seed,
-            env_kwargs=env_kwargs,
-            vec_env_cls=vec_env_cls,
-            wrapper_class=_world_model_with_repeat,
-            wrapper_kwargs=wrapper_kwargs,
-        )
-    venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
-    return VecWorldModel(venv, world_model, device=device)
+    if world_model is not None and config.action_repeat == 1:
+        venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
+        return VecWorldModel(venv, world_model, device=device)  # one batched encode for all envs
+    # Pixels, or a world model that must read every frame inside an action repeat: wrapped in each env.
+    wrapper_kwargs = {
+        "world_model": None if world_model is None else str(world_model),
+        "image_size": config.image_size,
+        "frame_stack": config.frame_stack,
+        "repeat": config.action_repeat,
+    }
+    return make_vec_env(
+        _raw_env,
+        config.n_envs,
+        seed=seed,
+        env_kwargs=env_kwargs,
+        vec_env_cls=vec_env_cls,
+        wrapper_class=_observe,
+        wrapper_kwargs=wrapper_kwargs,
+    )
 
 
-def _world_model_with_repeat(env: gym.Env, world_model: str, repeat: int) -> gym.Env:
-    return ActionRepeat(WorldModelObsWrapper(env, world_model), repeat)
-
-
-def _pixels_with_repeat(env: gym.Env, image_size: int, frame_stack: int, repeat: int) -> gym.Env:
-    env = wrap_pixels(env, image_size, frame_stack)
-    return ActionRepeat(env, repeat) if repeat > 1 else env
+def _observe(env: gym.Env, world_model: str | None, image_size: int, frame_stack: int, repeat: int) -> gym.Env:
+    """One training env's observations: pixels or [z, h], then the action repeat (as ``Agent.wrap_env``)."""
+    env = wrap_pixels(env, image_size, frame_stack) if world_model is None else WorldModelObsWrapper(env, world_model)
+    return repeat_actions(env, repeat)
 
 
 def _restore_vec_normalize(stats: Path, env):

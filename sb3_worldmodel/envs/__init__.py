@@ -16,7 +16,7 @@ from sb3_worldmodel.envs.car_racing import (
     resolve_env_id,
 )
 from sb3_worldmodel.envs.factory import env_id, make_car_racing, make_raw_env
-from sb3_worldmodel.envs.repeat import ActionRepeat
+from sb3_worldmodel.envs.repeat import ActionRepeat, repeat_actions
 from sb3_worldmodel.envs.shaping import NoProgressTermination
 
 __all__ = [
@@ -34,5 +34,6 @@ __all__ = [
     "fast_env_supported",
     "make_car_racing",
     "make_raw_env",
+    "repeat_actions",
     "resolve_env_id",
 ]

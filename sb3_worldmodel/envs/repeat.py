@@ -30,3 +30,8 @@ class ActionRepeat(gym.Wrapper):
             frames += 1
             if terminated or truncated or frames == self.repeat:
                 return obs, total, terminated, truncated, {**info, "frames": frames}
+
+
+def repeat_actions(env: gym.Env, repeat: int) -> gym.Env:
+    """``env`` in an :class:`ActionRepeat` of ``repeat`` steps, or unchanged for 1 (no wrapper on the step path)."""
+    return ActionRepeat(env, repeat) if repeat > 1 else env
