@@ -83,7 +83,7 @@ def test_the_wheel_is_what_runs(wheel_install, tmp_path):
     assert run.returncode == 0, run.stderr
     assert Path(run.stdout.strip()).is_relative_to(wheel_install)
     presets = sorted(p.name for p in (wheel_install / "sb3_worldmodel" / "train" / "presets").glob("*.yaml"))
-    assert presets == ["cpu.yaml", "full.yaml", "quick.yaml", "smoke.yaml"]
+    assert presets == ["cpu.yaml", "full.yaml", "quick.yaml", "smoke.yaml", "solve.yaml"]
 
 
 def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
@@ -100,6 +100,15 @@ def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
         assert f"figures/{figure}" in report
     stages = sorted(p.stem for p in (run_dir / "stages").glob("*.json"))
     assert "collect-wm2-policy" in stages and "train-mdrnn-wm2" in stages and "evaluate-ddpg-pixels" in stages
+    frames = {name: json.loads((run_dir / "stages" / f"{name}.json").read_text())["env_frames"] for name in stages}
+    assert frames["collect-wm2-random"] == 2 * 40 and frames["collect-wm2-policy"] == 2 * 50  # own step cut
+    trials = {
+        column: json.loads((run_dir / "agents" / agent_folder("cmaes", column) / "agent.json").read_text())["config"][
+            "trials"
+        ]
+        for column in ("wm1", "wm2")
+    }
+    assert trials == {"wm1": 1, "wm2": 2}  # wm2_agents applies on WM2 only
     assert "| CMA-ES |" in first.stdout  # the summary prints Table I
     assert (run_dir / "videos" / "best.mp4").stat().st_size > 1000 and "(videos/best.mp4)" in report
 
@@ -123,7 +132,7 @@ def test_run_folder_with_other_settings_is_refused(smoke_run, wheel_install, tmp
 
 def test_every_preset_and_experiment_file_loads():
     assert sorted(read_experiments()) == [1, 2, 3, 4, 5, 6]
-    for preset in ("smoke", "quick", "cpu", "full"):
+    for preset in ("smoke", "quick", "cpu", "solve", "full"):
         assert isinstance(load_pipeline_config(preset), PipelineConfig)
 
 
@@ -136,6 +145,12 @@ def test_bad_pipeline_settings_are_named(tmp_path):
         load_pipeline_config("huge")
     bad.write_text("vae: {epochz: 3}\n")
     with pytest.raises(UserError, match="vae: unknown or pipeline-set setting.*epochz"):
+        load_pipeline_config("smoke", bad)
+    bad.write_text("wm2_agents: {cmaes: {trails: 2}}\n")
+    with pytest.raises(UserError, match="wm2_agents: cmaes.*trails"):
+        load_pipeline_config("smoke", bad)
+    bad.write_text("wm2_agents: {sax: {}}\n")
+    with pytest.raises(UserError, match="wm2_agents: unknown algorithm.*sax"):
         load_pipeline_config("smoke", bad)
     bad.write_text("mdrnn: {seed: 3}\n")
     with pytest.raises(UserError, match="mdrnn: unknown or pipeline-set setting.*seed"):

@@ -34,7 +34,7 @@ def train_file(*parts: str) -> Iterator[Path]:
         yield path
 
 
-PRESETS = ("smoke", "quick", "cpu", "full")
+PRESETS = ("smoke", "quick", "cpu", "solve", "full")
 
 
 _SET_BY_PIPELINE = {"data", "out", "vae", "seed", "progress", "device"}
@@ -65,6 +65,9 @@ class PipelineConfig:
     """Std of Gaussian noise added to the controller's actions while collecting WM2's policy rollouts."""
     rollout_max_steps: Positive[int] | None = None
     """Cut collected rollouts after this many steps (None: CarRacing's 1000)."""
+    policy_rollout_max_steps: Positive[int] | None = None
+    """Cut WM2's policy rollouts after this many steps (None: ``rollout_max_steps``). A controller that drives
+    reaches the fast, late parts of a track only in full-length rollouts."""
     vae: dict[str, Any] = field(default_factory=dict)
     """Overrides of VAE training (`sb3-wm train-vae` flags as fields: epochs, batch_size, max_frames, ...)."""
     mdrnn: dict[str, Any] = field(default_factory=dict)
@@ -72,6 +75,9 @@ class PipelineConfig:
     agents: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per algorithm (cmaes, ppo, ddpg), overrides of the paper's settings (the defaults of the config classes in
     sb3_worldmodel.agents, which train/agents/ALGO.yaml document)."""
+    wm2_agents: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per algorithm, overrides for the agents trained on WM2 only, over ``agents`` (the WM1 controller that
+    collects WM2's data keeps ``agents``)."""
     eval_episodes: Positive[int] = 100
     """Episodes of each final evaluation (fixed seeds 1,000,000 ...; Table I: 100)."""
     eval_max_episode_steps: Positive[int] | None = None
@@ -96,11 +102,13 @@ class PipelineConfig:
         bad = sorted(set(config.experiments) - set(range(1, 7)))
         if bad:
             raise UserError(f"{where}: experiments must be among 1-6, got {bad}")
-        unknown_algos = sorted(set(config.agents) - set(ALGOS))
-        if unknown_algos:
-            raise UserError(f"{where}: agents: unknown algorithm(s) {', '.join(unknown_algos)}")
-        for algo, settings in config.agents.items():
-            load_config(algo, settings, where=f"{where}: agents: {algo}")
+        for section, agents in (("agents", config.agents), ("wm2_agents", config.wm2_agents)):
+            unknown_algos = sorted(set(agents) - set(ALGOS))
+            if unknown_algos:
+                raise UserError(f"{where}: {section}: unknown algorithm(s) {', '.join(unknown_algos)}")
+        for algo in set(config.agents) | set(config.wm2_agents):
+            load_config(algo, config.agent_settings(algo, "wm1"), where=f"{where}: agents: {algo}")
+            load_config(algo, config.agent_settings(algo, "wm2"), where=f"{where}: wm2_agents: {algo}")
         for section, settings, config_class in (
             ("vae", config.vae, VAETrainConfig),
             ("mdrnn", config.mdrnn, MDRNNTrainConfig),
@@ -115,6 +123,13 @@ class PipelineConfig:
             required = {"data": [], "out": "", "vae": ""} if section == "mdrnn" else {"data": [], "out": ""}
             load_settings(config_class, {**required, **settings}, f"{where}: {section}")
         return config
+
+    def agent_settings(self, algo: str, column: str) -> dict[str, Any]:
+        """The overrides of ``algo``'s settings for one Table I column (``wm2_agents`` over ``agents`` on WM2)."""
+        settings = dict(self.agents.get(algo, {}))
+        if column == "wm2":
+            settings.update(self.wm2_agents.get(algo, {}))
+        return settings
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -70,7 +70,8 @@ class Pipeline:
         config_path = self.run_dir / "config.json"
         current = self.config.to_dict()
         if config_path.is_file():
-            previous = json.loads(config_path.read_text())
+            # a field added since the run began counts as its default there
+            previous = {**PipelineConfig().to_dict(), **json.loads(config_path.read_text())}
             changed = sorted(
                 k for k in set(previous) | set(current) if k != "experiments" and previous.get(k) != current.get(k)
             )
@@ -99,7 +100,9 @@ class Pipeline:
         print(f"[pipeline] {name}: {record.seconds / 60:.1f} min. {detail}", flush=True)
 
     # --- stages ------------------------------------------------------------------------------------------------
-    def _collect(self, name: str, out: Path, rollouts: int, seed: int, policy: str = "brownian", noise=None) -> None:
+    def _collect(
+        self, name: str, out: Path, rollouts: int, seed: int, policy: str = "brownian", noise=None, max_steps=None
+    ) -> None:
         def run() -> tuple[int, str]:
             summary = collect_rollouts(
                 CollectConfig(
@@ -108,7 +111,7 @@ class Pipeline:
                     workers=self.config.workers,
                     policy=policy,
                     noise=noise,
-                    max_steps=self.config.rollout_max_steps,
+                    max_steps=max_steps or self.config.rollout_max_steps,
                     seed=seed,
                     stock_env=not self.config.fast_env,
                     progress=self.progress,
@@ -158,7 +161,7 @@ class Pipeline:
 
     def _agent(self, algo: str, column: str, world_model: Path | None) -> Path:
         agent_dir = self.run_dir / "agents" / agent_folder(algo, column)
-        overrides = dict(self.config.agents.get(algo, {}))
+        overrides = self.config.agent_settings(algo, column)
         overrides.setdefault("fast_env", self.config.fast_env)
         if algo == "cmaes":
             overrides.setdefault("workers", self.config.workers)
@@ -233,6 +236,7 @@ class Pipeline:
                 WM2_POLICY_SEED,
                 policy=str(controller),
                 noise=self.config.policy_noise,
+                max_steps=self.config.policy_rollout_max_steps,
             )
             wm2 = self._world_model("wm2", [random_dir, policy_dir])
             for number in chosen:
