@@ -166,3 +166,18 @@ def test_the_device_setting_reaches_vae_training(tmp_path):
         Pipeline(config, tmp_path / "run", progress=False).run()
     assert (tmp_path / "run" / "stages" / "collect-wm1.json").is_file()  # it failed in train-vae, the next stage
     assert not (tmp_path / "run" / "stages" / "train-vae-wm1.json").exists()
+
+
+def test_a_run_folder_from_before_a_new_setting_still_resumes(tmp_path):
+    from sb3_worldmodel.pipeline import Pipeline
+
+    config = load_pipeline_config("smoke")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    older = {k: v for k, v in config.to_dict().items() if k not in ("wm2_agents", "policy_rollout_max_steps")}
+    (run_dir / "config.json").write_text(json.dumps(older))
+    with pytest.raises(UserError, match="policy_rollout_max_steps"):  # smoke sets it: not the default
+        Pipeline(config, run_dir, progress=False)._prepare()
+    config = dataclasses.replace(config, policy_rollout_max_steps=None, wm2_agents={})
+    Pipeline(config, run_dir, progress=False)._prepare()  # at their defaults, the missing fields match
+    assert json.loads((run_dir / "config.json").read_text())["wm2_agents"] == {}
