@@ -252,6 +252,29 @@ def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_pa
     np.testing.assert_array_equal(agent.predict(obs)[0], pickled.predict(obs)[0])
 
 
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_dropping_optimizer_state_keeps_the_policy_and_shrinks_the_file(algo, wm_path, tmp_path):
+    from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
+    from sb3_worldmodel.agents.registry import drop_optimizer_state
+
+    out = tmp_path / algo
+    config = {**SB3_TEST_CONFIG, "eval_episodes": 1, "max_episode_steps": 20}
+    if algo != "ppo":
+        config["learning_starts"] = 10
+    train_agent(algo, out, world_model=wm_path, config=config, timesteps=40, device="cpu", progress_bar=False)
+    before = load_agent(out)
+    size = (out / "best_model.zip").stat().st_size
+    saved = drop_optimizer_state(out / "best_model.zip")
+    assert saved > 0 and (out / "best_model.zip").stat().st_size == size - saved
+    after = load_agent(out)
+    obs = np.random.default_rng(0).normal(size=(3, 288)).astype(np.float32)
+    np.testing.assert_array_equal(after.predict(obs)[0], before.predict(obs)[0])
+    model = SB3_ALGORITHMS[algo].sb3_class.load(out / "best_model.zip", device="cpu")
+    optimizers = [model.policy.optimizer] if algo == "ppo" else [model.actor.optimizer, model.critic.optimizer]
+    assert all(not optimizer.state for optimizer in optimizers)  # Adam starts afresh from here
+    assert optimizers[0].param_groups[0]["lr"] > 0
+
+
 def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_path):
     out = tmp_path / "ddpg"
     config = {**SB3_TEST_CONFIG, "learning_starts": 50}

@@ -6,6 +6,7 @@ CMA-ES is ours (:mod:`.controller`, :mod:`.cmaes`); the SB3 algorithms come from
 from __future__ import annotations
 
 import importlib.resources
+import io
 import json
 import os
 import zipfile
@@ -14,13 +15,14 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import torch
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
 from sb3_worldmodel.agents.controller import LinearController
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml, shipped_names
+from sb3_worldmodel.files import TRAIN_PACKAGE, atomic_write, read_yaml, shipped_names
 from sb3_worldmodel.settings import load_settings
 
 ALGOS: tuple[str, ...] = ("cmaes", *SB3_ALGORITHMS)
@@ -163,3 +165,31 @@ def load_policy(algo: str, path: Path, device: str = "cpu", custom_objects: dict
         return SB3_ALGORITHMS[algo].sb3_class.load(path, device=device, custom_objects=custom_objects)
     except Exception as exc:  # SB3 raises many kinds on a damaged zip
         raise UserError(f"model '{path}': not a loadable SB3 {algo.upper()} model ({exc})") from None
+
+
+def drop_optimizer_state(path: str | os.PathLike) -> int:
+    """
+    Empty the optimizer states (Adam's moment estimates) in an SB3 model file, in place; return the bytes saved.
+
+    Acting never reads them, so the policy acts exactly as before, and a model trained on from here starts its
+    optimizer afresh. For shipping: the moments of PPO's policy are twice the size of its weights.
+    """
+    path = Path(path)
+    with zipfile.ZipFile(path) as archive:
+        entries = {info.filename: archive.read(info) for info in archive.infolist()}
+    for name, data in entries.items():
+        if name.endswith("optimizer.pth"):
+            state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            state["state"] = {}
+            buffer = io.BytesIO()
+            torch.save(state, buffer)
+            entries[name] = buffer.getvalue()
+    size = path.stat().st_size
+
+    def write(tmp: str) -> None:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
+            for name, data in entries.items():
+                archive.writestr(name, data)
+
+    atomic_write(path, write)
+    return size - path.stat().st_size
