@@ -1,0 +1,14 @@
+# CMA-ES settings that drive on a WM2 within about 1 million env frames (`sb3-wm train cmaes --config cmaes_tuned`):
+# the paper's population of 16, each candidate scored on 2 tracks, full-length training episodes that end
+# after 100 steps without a new tile. Over seeds 0, 1 (and 2) on a WM2, docs/results.md lists what it scored.
+algo: cmaes
+
+generations: 40
+popsize: 16
+trials: 2                  # 2 tracks per candidate (the paper: 1; Ha & Schmidhuber: 16)
+no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile; model
+                           # selection and evaluation play CarRacing's own 1000 steps
+max_episode_steps: null
+eval_every: 10
+eval_episodes: 10
+batch_episodes: 8
