@@ -163,6 +163,32 @@ def test_no_progress_termination_ends_a_standing_car():
     assert last == pytest.approx(rewards[-1] - 50.0)
 
 
+def test_skipped_tile_penalty_charges_tiles_left_behind_at_the_end():
+    from sb3_worldmodel.envs.shaping import SkippedTilePenalty, skipped_tiles
+
+    plain = make_raw_env(max_episode_steps=40)
+    charged = make_raw_env(max_episode_steps=40, skipped_tile_penalty=5.0)
+    assert isinstance(charged, SkippedTilePenalty)
+    for env in (plain, charged):
+        env.reset(seed=3)
+    track = charged.unwrapped
+    assert skipped_tiles(track) == 0  # the car starts on tiles 0 and 1
+    rewards = {"plain": [], "charged": []}
+    for step in range(40):
+        if step == 20:  # as the contact listener marks tiles: 2..9 and 12..15 visited, 10 and 11 skipped
+            for env in (plain, charged):
+                for tile in env.unwrapped.road:
+                    tile.road_visited = tile.road_visited or 2 <= tile.idx <= 15 and tile.idx not in (10, 11)
+        results = [env.step(np.zeros(3, np.float32)) for env in (plain, charged)]
+        rewards["plain"].append(results[0][1])
+        rewards["charged"].append(results[1][1])
+    assert results[1][3] and results[1][4]["skipped_tiles"] == 2 == skipped_tiles(track)
+    assert rewards["charged"][:-1] == rewards["plain"][:-1]
+    assert rewards["charged"][-1] == pytest.approx(rewards["plain"][-1] - 2 * 5.0)
+    with pytest.raises(ValueError, match="penalty must be >= 0"):
+        SkippedTilePenalty(plain, -1.0)
+
+
 def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):
     tuned = load_config("ppo", "ppo_tuned")
     assert tuned.use_sde and tuned.normalize_reward and tuned.lr_schedule == "linear" and tuned.no_progress_patience

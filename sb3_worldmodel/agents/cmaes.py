@@ -178,6 +178,7 @@ def train_cmaes(
             "sigma0": config.sigma0,
             "squash": config.squash,
             "no_progress_patience": config.no_progress_patience,
+            "skipped_tile_penalty": config.skipped_tile_penalty,
             "batch_episodes": config.batch_episodes,
             "dream": None if dream is None else dream.to_dict(),
             "dream_steps": 0,
@@ -211,6 +212,7 @@ def train_cmaes(
         max_episode_steps=config.max_episode_steps,
         squash=config.squash,
         no_progress_patience=config.no_progress_patience,
+        skipped_tile_penalty=config.skipped_tile_penalty,
         batch_episodes=config.batch_episodes,
     )
     dreaming = (
@@ -228,8 +230,8 @@ def train_cmaes(
             )
             dreams = stack.enter_context(dreaming)
             selector = runner  # model selection plays CarRacing's own episodes, never the training-only cut
-            if config.no_progress_patience is not None:
-                plain = dataclasses.replace(spec, no_progress_patience=None)
+            if config.no_progress_patience is not None or config.skipped_tile_penalty:
+                plain = dataclasses.replace(spec, no_progress_patience=None, skipped_tile_penalty=0.0)
                 selector = stack.enter_context(
                     make_runner(plain, workers, backend=backend, max_workers=_batches(config.eval_episodes, config))
                 )
@@ -324,6 +326,7 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
     state.setdefault("squash", LEGACY_SQUASH)  # a state written before the squashing was a setting
     state.setdefault("no_progress_patience", None)
     state.setdefault("batch_episodes", 1)  # written before episodes were batched
+    state.setdefault("skipped_tile_penalty", 0.0)
     fixed: Sequence[tuple[str, Any]] = (
         ("seed", seed),
         ("popsize", config.popsize),
@@ -332,6 +335,7 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
         ("squash", config.squash),
         ("no_progress_patience", config.no_progress_patience),
         ("batch_episodes", config.batch_episodes),
+        ("skipped_tile_penalty", config.skipped_tile_penalty),
         ("dream", None if dream is None else dream.to_dict()),
     )
     for key, value in fixed:

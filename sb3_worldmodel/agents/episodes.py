@@ -115,6 +115,8 @@ class AgentSpec:
     """How controller tasks' outputs become actions (:data:`~sb3_worldmodel.agents.controller.SQUASHES`)."""
     no_progress_patience: int | None = None
     """Controller tasks: end episodes after this many steps without a new tile (training only)."""
+    skipped_tile_penalty: float = 0.0
+    """Controller tasks: charged per tile left unvisited behind the car when an episode ends (training only)."""
     batch_episodes: int = 1
     """Controller tasks: play up to this many episodes in lock-step with one batched world-model call per step
     (:mod:`~sb3_worldmodel.agents.lockstep`); results depend on it, never on the number of workers."""
@@ -126,7 +128,12 @@ class AgentSpec:
         """
         if self.world_model is not None:
             make_env = functools.partial(
-                make_raw_env, self.fast_env, None, self.max_episode_steps, self.no_progress_patience
+                make_raw_env,
+                self.fast_env,
+                None,
+                self.max_episode_steps,
+                self.no_progress_patience,
+                skipped_tile_penalty=self.skipped_tile_penalty,
             )
             world_model = load_world_model(self.world_model)
             sizes = {"obs_size": world_model.config.obs_size, "action_dim": world_model.config.action_dim}

@@ -101,6 +101,7 @@ def _make_observing_env(
         "max_episode_steps": config.max_episode_steps,
         "no_progress_patience": config.no_progress_patience,
         "no_progress_penalty": config.no_progress_penalty,
+        "skipped_tile_penalty": config.skipped_tile_penalty,
     }
     if world_model is not None and config.action_repeat == 1:
         venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)

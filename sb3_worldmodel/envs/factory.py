@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 
 from sb3_worldmodel.envs.car_racing import resolve_env_id
-from sb3_worldmodel.envs.shaping import NoProgressTermination
+from sb3_worldmodel.envs.shaping import NoProgressTermination, SkippedTilePenalty
 
 
 def make_car_racing(fast: bool = True, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
@@ -35,6 +35,7 @@ def make_raw_env(
     max_episode_steps: int | None = None,
     no_progress_patience: int | None = None,
     no_progress_penalty: float = 0.0,
+    skipped_tile_penalty: float = 0.0,
 ) -> gym.Env:
     """
     A CarRacing-v3 env with raw 96x96x3 frames.
@@ -45,9 +46,13 @@ def make_raw_env(
     :param no_progress_patience: training only: end episodes after this many consecutive negative-reward steps
         (:class:`NoProgressTermination`; None: never)
     :param no_progress_penalty: training only: subtracted from the reward of the step that ends such an episode
+    :param skipped_tile_penalty: training only: charged per tile left behind unvisited when an episode ends
+        (:class:`SkippedTilePenalty`; 0: off)
     """
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     env = make_car_racing(fast=fast, render_mode=render_mode, **kwargs)
     if no_progress_patience is not None:
         env = NoProgressTermination(env, no_progress_patience, no_progress_penalty)
+    if skipped_tile_penalty:
+        env = SkippedTilePenalty(env, skipped_tile_penalty)
     return env

@@ -47,3 +47,39 @@ class NoProgressTermination(gym.Wrapper):
             reward -= self.penalty
             info = {**info, "no_progress": True}
         return obs, reward, terminated, truncated, info
+
+
+def skipped_tiles(car_racing: Any) -> int:
+    """Tiles of a CarRacing track left unvisited behind the furthest tile visited (its ``road`` tiles by index)."""
+    furthest = max((tile.idx for tile in car_racing.road if tile.road_visited), default=0)
+    return sum(1 for tile in car_racing.road if not tile.road_visited and tile.idx < furthest)
+
+
+class SkippedTilePenalty(gym.Wrapper):
+    """
+    At the end of an episode, subtract ``penalty`` for every tile the car left behind unvisited.
+
+    A CarRacing-v3 lap ends only once every tile has been visited (gymnasium sets ``new_lap`` on a first visit of
+    tile 0 only, and the car starts on it). A car that cuts a corner past a tile therefore never finishes: it
+    drives on to step 1000 and the env's step cost eats the points its lap earned, a cost that a training
+    episode ended early by :class:`NoProgressTermination` mostly does not see. This wrapper charges it at the
+    episode's end instead, as ``penalty`` per tile below the furthest one visited that was never visited; the
+    count goes to ``info["skipped_tiles"]``. Wrap it outside the other wrappers, so that every end is charged.
+
+    :param env: a CarRacing env (or one wrapping it)
+    :param penalty: subtracted per skipped tile from the reward of the episode's last step
+    """
+
+    def __init__(self, env: gym.Env, penalty: float) -> None:
+        if penalty < 0:
+            raise ValueError(f"penalty must be >= 0, got {penalty}")
+        super().__init__(env)
+        self.penalty = penalty
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            skipped = skipped_tiles(self.env.unwrapped)
+            reward -= self.penalty * skipped
+            info = {**info, "skipped_tiles": skipped}
+        return obs, reward, terminated, truncated, info
