@@ -299,6 +299,10 @@ def test_dropping_optimizer_state_keeps_the_policy_and_shrinks_the_file(algo, wm
     optimizers = [model.policy.optimizer] if algo == "ppo" else [model.actor.optimizer, model.critic.optimizer]
     assert all(not optimizer.state for optimizer in optimizers)  # Adam starts afresh from here
     assert optimizers[0].param_groups[0]["lr"] > 0
+    (out / "not_a_model.zip").write_text("text")
+    with pytest.raises(UserError, match="not_a_model.zip': not a readable SB3 model file"):
+        drop_optimizer_state(out / "not_a_model.zip")
+    assert (out / "not_a_model.zip").read_text() == "text"
 
 
 def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_path):

@@ -192,8 +192,8 @@ def test_no_progress_patience_cuts_training_episodes_only(wm_path, tmp_path):
     assert selection + 2 * 4 <= frames < selection + 2 * 4 * 50  # 2 generations x 4 candidates, cut short
     with pytest.raises(UserError, match="no_progress_patience"):
         train_agent("cmaes", out, wm_path, config={**config, "no_progress_patience": 9}, workers=0, progress_bar=False)
+    charged = {**config, "skipped_tile_penalty": 5.0}
     with pytest.raises(UserError, match="skipped_tile_penalty"):  # another training shaping: another run
-        charged = {**config, "skipped_tile_penalty": 5.0}
         train_agent("cmaes", out, wm_path, config=charged, workers=0, progress_bar=False)
     for batch in (1, 4):
         spec = AgentSpec(world_model=wm_path, skipped_tile_penalty=5.0, batch_episodes=batch)

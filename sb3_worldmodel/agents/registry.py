@@ -175,8 +175,11 @@ def drop_optimizer_state(path: str | os.PathLike) -> int:
     optimizer afresh. For shipping: the moments of PPO's policy are twice the size of its weights.
     """
     path = Path(path)
-    with zipfile.ZipFile(path) as archive:
-        entries = {info.filename: archive.read(info) for info in archive.infolist()}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            entries = {info.filename: archive.read(info) for info in archive.infolist()}
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise UserError(f"model '{path}': not a readable SB3 model file ({exc})") from None
     for name, data in entries.items():
         if name.endswith("optimizer.pth"):
             state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
