@@ -264,12 +264,19 @@ def evaluate_folder(
     finally:
         bar.close()
         progress.close()
+
+    # Paths relative to the JSON's folder, so that a results file still names the right files once its folder
+    # moves (a shipped pretrained agent, a copied run).
+    def near_out(path: str | os.PathLike) -> str:
+        return os.path.relpath(Path(path).resolve(), out_path.parent.resolve())
+
+    result.extra["agent_dir"] = near_out(agent_dir)
     if agent.world_model is not None:
         wm_path = resolve_world_model(agent.info, Path(agent_dir), check_hash=False)
-        result.extra["world_model"] = {"path": str(wm_path), "sha256": file_sha256(wm_path)}
+        result.extra["world_model"] = {"path": near_out(wm_path), "sha256": file_sha256(wm_path)}
     if video_dir is not None and video_episodes:
         videos = record_videos(agent, seeds[:video_episodes], video_dir, deterministic, max_episode_steps)
-        result.extra["videos"] = [str(p) for p in videos]
+        result.extra["videos"] = [near_out(p) for p in videos]
     write_json(out_path, result.to_dict())
     progress.path.unlink(missing_ok=True)
     return result, out_path

@@ -72,6 +72,10 @@ def test_cli_writes_json_and_video(cmaes_dir, tmp_path, capsys):
     data = json.loads((cmaes_dir / "eval.json").read_text())
     assert data["seeds"] == [1_000_000, 1_000_001] and len(data["returns"]) == 2 and data["lengths"] == [15, 15]
     assert data["algo"] == "cmaes" and data["mean"] == pytest.approx(np.mean(data["returns"]))
+    # paths relative to the JSON's folder: they stay right when the folder moves (shipped agents)
+    assert data["agent_dir"] == "."
+    assert (cmaes_dir / data["world_model"]["path"]).resolve() == (cmaes_dir / "../world_model.pt").resolve()
+    assert [(cmaes_dir / v).resolve() for v in data["videos"]] == [(videos / "episode-1000000.mp4").resolve()]
     video = cv2.VideoCapture(str(videos / "episode-1000000.mp4"))
     frames = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
     video.release()
