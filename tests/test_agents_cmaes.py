@@ -200,3 +200,13 @@ def test_no_progress_patience_cuts_training_episodes_only(wm_path, tmp_path):
         _, env = spec.build()
         make_env = env._make_env if batch > 1 else lambda env=env: env.env
         assert type(make_env()).__name__ == "SkippedTilePenalty"
+
+
+def test_cmaes_tiles_is_cmaes_tuned_with_the_skipped_tile_charge():
+    import dataclasses
+
+    from sb3_worldmodel.agents import load_config
+
+    tuned, tiles = load_config("cmaes", "cmaes_tuned"), load_config("cmaes", "cmaes_tiles")
+    assert tuned.skipped_tile_penalty == 0.0 and tiles.skipped_tile_penalty == 30.0
+    assert dataclasses.replace(tiles, skipped_tile_penalty=0.0) == tuned
