@@ -374,3 +374,53 @@ def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, wm_path
     assert len(result.returns) == 2 and all(length == 50 for length in result.lengths)
     with pytest.raises(UserError, match="ent_coef must be"):
         load_config(algo, {"ent_coef": "lots"})
+
+
+def test_clip_brake_actions_map_the_agent_box_to_car_racing():
+    from sb3_worldmodel.envs import clip_brake_actions
+
+    agent = np.array([[0.0, 0.0, 0.0], [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0.5, 0.2, 0.6], [2.0, 3.0, -4.0]])
+    np.testing.assert_allclose(
+        clip_brake_actions(agent.copy()),
+        [[0.0, 0.5, 0.0], [-1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.6, 0.6], [1.0, 1.0, 0.0]],
+    )
+    with pytest.raises(UserError, match="action_map: 'squash' is not one of 'env', 'clip_brake'"):
+        load_config("sac", None, action_map="squash")
+
+
+def test_clip_brake_training_env_feeds_the_world_model_car_racing_actions(wm_path):
+    """The batched training path and the agent's own wrappers see the same frames and h for the same actions."""
+    from sb3_worldmodel.envs import ClipBrakeActions
+    from sb3_worldmodel.wrappers import WorldModelObsWrapper
+
+    config = load_config("sac", None, n_envs=1, vec_env="dummy", max_episode_steps=30, action_map="clip_brake")
+    venv = make_training_env(config, wm_path, seed=7)
+    single = ClipBrakeActions(WorldModelObsWrapper(make_raw_env(max_episode_steps=30), wm_path))
+    direct = WorldModelObsWrapper(make_raw_env(max_episode_steps=30), wm_path)
+    assert venv.action_space == single.action_space == ClipBrakeActions(direct).action_space
+    first = venv.reset()[0]
+    np.testing.assert_allclose(single.reset(seed=7)[0], first, atol=1e-5)
+    np.testing.assert_allclose(direct.reset(seed=7)[0], first, atol=1e-5)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        action = rng.uniform(-1, 1, 3).astype(np.float32)
+        env_action = np.array([action[0], (action[1] + 1) / 2, max(action[2], 0.0)], np.float32)
+        batched = venv.step(action[None])[0][0]
+        wrapped = single.step(action)[0]
+        by_hand = direct.step(env_action)[0]
+        np.testing.assert_allclose(batched, wrapped, atol=1e-5)
+        np.testing.assert_allclose(wrapped, by_hand, atol=1e-5)
+    venv.close()
+
+
+def test_sac_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
+    out = tmp_path / "sac_clip_brake"
+    config = {**SB3_TEST_CONFIG, "timesteps": 60, "eval_every": 60, "learning_starts": 10, "action_map": "clip_brake"}
+    train_agent("sac", out, wm_path, config=config, device="cpu", progress_bar=False)
+    info = json.loads((out / "agent.json").read_text())
+    assert info["action_map"] == "clip_brake"
+    agent = load_agent(out)
+    assert agent.make_env().__class__.__name__ == "ClipBrakeActions"
+    assert agent.policy.action_space.low.tolist() == [-1.0, -1.0, -1.0]
+    result = evaluate_agent(out, episodes=1, workers=0, max_episode_steps=20)
+    assert result.lengths[0] == 20

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sb3_worldmodel.agents.controller import SQUASHES
+from sb3_worldmodel.envs.actions import check_action_map
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
@@ -65,6 +66,11 @@ class SB3AgentConfig(AgentConfig):
     """Env steps per decision: each action is applied this many times and the rewards summed, in training,
     selection and evaluation alike (the world model still reads every frame). Timesteps count decisions;
     ``env_frames`` in agent.json counts frames."""
+    action_map: str = "env"
+    """The agent's action space: "env" (CarRacing's own box; a squashed policy, as SAC's, TQC's and DDPG's, rescales
+    to it and so brakes at 0.5 at its centre) or "clip_brake" ([-1, 1]^3 with gas = (a + 1) / 2 and
+    brake = clip(a, 0, 1), World Models' mapping: no brake at the centre). Part of the agent: training, selection and
+    evaluation alike."""
     gamma: Probability = 0.99
     """Discount (not given in the paper; SB3's default)."""
     features_dim: Positive[int] = 512
@@ -80,6 +86,7 @@ class SB3AgentConfig(AgentConfig):
         super().__post_init__()
         if self.vec_env not in ("subproc", "dummy"):
             raise UserError(f"config vec_env: {self.vec_env!r} is not one of 'subproc', 'dummy'")
+        check_action_map(self.action_map)
         if self.lr_schedule not in LR_SCHEDULES:
             raise UserError(
                 f"config lr_schedule: {self.lr_schedule!r} is not one of {', '.join(map(repr, LR_SCHEDULES))}"

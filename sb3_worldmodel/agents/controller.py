@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_worldmodel.envs.actions import clip_brake_actions
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, not_a_file
 
@@ -21,13 +22,11 @@ def squash_actions(raw: np.ndarray, squash: str = "clip_brake") -> np.ndarray:
         measured; docs/results.md)
     """
     action = np.tanh(raw)
-    action[..., 1] = (action[..., 1] + 1.0) / 2.0
     if squash == "clip_brake":
-        action[..., 2] = np.clip(action[..., 2], 0.0, 1.0)
-    elif squash == "affine":
-        action[..., 2] = (action[..., 2] + 1.0) / 2.0
-    else:
+        return clip_brake_actions(action)
+    if squash != "affine":
         raise UserError(f"squash: {squash!r} is not one of {', '.join(SQUASHES)}")
+    action[..., 1:] = (action[..., 1:] + 1.0) / 2.0
     return action
 
 

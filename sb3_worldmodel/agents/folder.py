@@ -42,6 +42,7 @@ from sb3_worldmodel.agents.registry import (
     load_policy,
     saved_model_data,
 )
+from sb3_worldmodel.envs.actions import map_actions
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
@@ -116,6 +117,7 @@ def new_agent_info(
         "env_id": env_id(config.fast_env),
         "fast_env": config.fast_env,
         "action_repeat": getattr(config, "action_repeat", 1),
+        "action_map": getattr(config, "action_map", "env"),
         "config": config.to_dict(),
         "seed": seed,
         "seeds": {
@@ -217,13 +219,14 @@ class Agent:
         return self.wrap_env(raw)
 
     def wrap_env(self, env: gym.Env) -> gym.Env:
-        """Apply the observation wrappers (and action repeat) the agent was trained with to a raw CarRacing env."""
+        """Apply the observation wrappers, action repeat and action map the agent was trained with to a raw env."""
         if self.obs_mode == OBS_WORLD_MODEL:
             env = WorldModelObsWrapper(env, self.world_model)
         else:
             pixels = self.info["pixels"]
             env = wrap_pixels(env, pixels["image_size"], pixels["frame_stack"], pixels["interpolation"])
-        return repeat_actions(env, self.info.get("action_repeat", 1))  # older agent folders record none
+        env = repeat_actions(env, self.info.get("action_repeat", 1))  # older agent folders record neither
+        return map_actions(env, self.info.get("action_map", "env"))
 
     def predict(
         self,

@@ -33,6 +33,7 @@ from sb3_worldmodel.agents.folder import (
 from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.dream import DreamConfig, WorldModelDreamVecEnv
+from sb3_worldmodel.envs.actions import map_vec_actions
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
@@ -63,7 +64,7 @@ def make_training_env(
     The SB3 training VecEnv: raw frames (Monitor-wrapped, so infos carry episode returns) -> [z, h] or pixels; with
     ``dream``, ``n_envs`` batched dreams of the world model (VecMonitor-wrapped).
     """
-    env = _make_observing_env(config, world_model, seed, device, dream)
+    env = map_vec_actions(_make_observing_env(config, world_model, seed, device, dream), config.action_map)
     if config.normalize_reward:
         from stable_baselines3.common.vec_env import VecNormalize
 
