@@ -413,9 +413,12 @@ def test_clip_brake_training_env_feeds_the_world_model_car_racing_actions(wm_pat
     venv.close()
 
 
-def test_sac_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
+def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
+    tuned = load_config("sac", "sac_tuned")
+    assert tuned.action_map == "clip_brake" and tuned.no_progress_penalty > 0 and tuned.gradient_steps == 2
     out = tmp_path / "sac_clip_brake"
-    config = {**SB3_TEST_CONFIG, "timesteps": 60, "eval_every": 60, "learning_starts": 10, "action_map": "clip_brake"}
+    small = {"timesteps": 60, "eval_every": 60, "learning_starts": 10, "batch_size": 16}
+    config = dataclasses.replace(tuned, **{**SB3_TEST_CONFIG, **small})
     train_agent("sac", out, wm_path, config=config, device="cpu", progress_bar=False)
     info = json.loads((out / "agent.json").read_text())
     assert info["action_map"] == "clip_brake"
