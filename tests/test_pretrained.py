@@ -94,7 +94,7 @@ def test_shipped_models_match_their_manifest_and_load(monkeypatch):
 
 
 @pytest.mark.skipif(not (SHIPPED / "manifest.json").is_file(), reason="no models shipped")
-def test_shipped_agents_play_their_recorded_first_episodes_again(monkeypatch):
+def test_shipped_agents_play_their_recorded_first_episode_again(monkeypatch):
     from sb3_worldmodel.evaluate import evaluate_agent
 
     monkeypatch.delenv(PRETRAINED_ENV, raising=False)
@@ -103,5 +103,6 @@ def test_shipped_agents_play_their_recorded_first_episodes_again(monkeypatch):
             continue
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         assert recorded["mean"] == pytest.approx(entry["score"]["mean"])
-        result = evaluate_agent(f"pretrained:{name}", episodes=2, seed=recorded["seeds"][0], workers=0)
-        assert list(result.returns) == pytest.approx(recorded["returns"][:2], abs=1e-6), name
+        # one full episode per agent: exact returns, at a CI cost of about 10 s each
+        result = evaluate_agent(f"pretrained:{name}", episodes=1, seed=recorded["seeds"][0], workers=0)
+        assert list(result.returns) == pytest.approx(recorded["returns"][:1], abs=1e-6), name
