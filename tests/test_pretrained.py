@@ -103,6 +103,6 @@ def test_shipped_agents_play_their_recorded_first_episode_again(monkeypatch):
             continue
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         assert recorded["mean"] == pytest.approx(entry["score"]["mean"])
-        # one full episode per agent: exact returns, at a CI cost of about 10 s each
+        # one full episode per agent: its exact return, for one episode of CI time per shipped agent
         result = evaluate_agent(f"pretrained:{name}", episodes=1, seed=recorded["seeds"][0], workers=0)
         assert list(result.returns) == pytest.approx(recorded["returns"][:1], abs=1e-6), name
