@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 from sb3_worldmodel.models.world_model import init_world_model
+
+
+def pytest_configure(config):
+    """Under pytest-xdist each test process gets one torch thread (and so do the processes it starts), so that the
+    test processes, one per core, do not oversubscribe the cores."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ["OMP_NUM_THREADS"] = "1"
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
