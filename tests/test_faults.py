@@ -42,17 +42,21 @@ def run(*args: str, timeout: int = 180) -> subprocess.CompletedProcess:
     return done
 
 
-def children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid``."""
-    found = []
+def descendants(pid: int) -> list[int]:
+    """The processes below ``pid``: its children (spawned workers, or a forkserver) and theirs (forked workers)."""
+    parents = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
                 stat = Path(f"/proc/{entry}/stat").read_text()
             except OSError:
                 continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                found.append(int(entry))
+            parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, frontier = [], [pid]
+    while frontier:
+        below = [child for child, parent in parents.items() if parent in frontier]
+        found += below
+        frontier = below
     return found
 
 
@@ -94,7 +98,7 @@ def kill_mid_run(
 
     def watching(condition: Callable[[], bool]) -> Callable[[], bool]:
         def check() -> bool:
-            seen.update(children(process.pid))
+            seen.update(descendants(process.pid))
             return condition()
 
         return check
@@ -102,7 +106,7 @@ def kill_mid_run(
     reached = wait_until(watching(milestone), 120, process)
     delay = RNG.uniform(0, max_delay)
     wait_until(watching(lambda: False), delay, process)
-    seen.update(children(process.pid))
+    seen.update(descendants(process.pid))
     kids = sorted(seen)
     finished = process.poll() is not None
     assert finished or len(kids) >= workers, f"{tool}: expected {workers} worker processes, found {kids}"
@@ -269,7 +273,7 @@ def test_workers_die_with_a_terminated_parent(reference, tmp_path, tool):
     process = subprocess.Popen(cli(*args), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         assert wait_until(lambda: _safe(started), 120, process), process.stderr.read().decode()[-2000:]
-        workers = children(process.pid)
+        workers = descendants(process.pid)
         assert len(workers) >= 2  # the pool's workers (and the resource tracker)
         process.send_signal(sig)
         process.wait(10)

@@ -70,7 +70,34 @@ def die_with_parent_if_worker() -> None:
     parent = multiprocessing.parent_process()
     if parent is None:
         return
-    if not parent.is_alive():  # the process that started this one is gone already
-        os._exit(1)
-    # The direct parent: the starting process itself (spawn), or the forkserver, which exits with it.
+    if os.getppid() == parent.pid:  # spawn (or fork): the process that started this one is its OS parent
+        if not parent.is_alive():  # ... and it is gone already
+            os._exit(1)
+        die_with_parent(parent.pid)
+        return
+    # Forked by a forkserver on behalf of parent.pid. The forkserver outlives a killed parent for as long as any
+    # of its children lives, so end with either of them.
     die_with_parent(os.getppid())
+    threading.Thread(target=_watch_pid, args=(parent.pid,), name="sb3wm-requester-watch", daemon=True).start()
+
+
+def _watch_pid(pid: int) -> None:
+    """Exit this process once process ``pid`` has ended (a pidfd where Linux has one, else polling)."""
+    try:
+        if hasattr(os, "pidfd_open"):
+            import select
+
+            try:
+                fd = os.pidfd_open(pid)
+            except ProcessLookupError:
+                os._exit(1)
+            except OSError:  # pidfds unsupported by this kernel: poll below
+                pass
+            else:
+                select.select([fd], [], [])  # readable once the process has terminated
+                os._exit(1)
+        while True:
+            os.kill(pid, 0)
+            time.sleep(WATCH_INTERVAL_S)
+    except ProcessLookupError:
+        os._exit(1)
