@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import multiprocessing
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -32,7 +31,7 @@ from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent
 from sb3_worldmodel.agents.lockstep import LockstepEpisodes, batch_slices
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, default_workers
+from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, default_workers, worker_context
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
 
@@ -264,11 +263,10 @@ class EpisodeRunner:
                 raise ValueError("EpisodeRunner: an in-memory Agent runs in-process; pass workers=0 or an AgentSpec")
             self._agent, self._env = agent, agent.make_env(max_episode_steps=max_episode_steps)
         elif workers > 0:
-            # spawn: workers import torch afresh instead of inheriting the parent's threads (fork-safety).
             # An executor rather than multiprocessing.Pool: a worker that dies fails the run (BrokenProcessPool)
             # instead of being restarted forever.
             self._pool = ProcessPoolExecutor(
-                workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker, initargs=(agent,)
+                workers, mp_context=worker_context(), initializer=_init_worker, initargs=(agent,)
             )
         else:
             self._agent, self._env = agent.build()

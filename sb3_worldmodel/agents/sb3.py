@@ -39,6 +39,7 @@ from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, write_json
 from sb3_worldmodel.models.device import resolve_device
+from sb3_worldmodel.parallel.backend import worker_context
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import VecWorldModel, WorldModelObsWrapper, load_world_model
 
@@ -96,7 +97,9 @@ def _make_observing_env(
         dreams.seed(seed)
         return VecMonitor(dreams)
 
-    vec_env_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
+    vec_env_cls, vec_env_kwargs = DummyVecEnv, None
+    if config.vec_env == "subproc" and config.n_envs > 1:  # the workers start from the preloaded forkserver
+        vec_env_cls, vec_env_kwargs = SubprocVecEnv, {"start_method": worker_context().get_start_method()}
     env_kwargs = {
         "fast": config.fast_env,
         "max_episode_steps": config.max_episode_steps,
@@ -104,8 +107,9 @@ def _make_observing_env(
         "no_progress_penalty": config.no_progress_penalty,
         "skipped_tile_penalty": config.skipped_tile_penalty,
     }
+    common = {"seed": seed, "env_kwargs": env_kwargs, "vec_env_cls": vec_env_cls, "vec_env_kwargs": vec_env_kwargs}
     if world_model is not None and config.action_repeat == 1:
-        venv = make_vec_env(_raw_env, config.n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=vec_env_cls)
+        venv = make_vec_env(_raw_env, config.n_envs, **common)
         return VecWorldModel(venv, world_model, device=device)  # one batched encode for all envs
     # Pixels, or a world model that must read every frame inside an action repeat: wrapped in each env.
     wrapper_kwargs = {
@@ -114,15 +118,7 @@ def _make_observing_env(
         "frame_stack": config.frame_stack,
         "repeat": config.action_repeat,
     }
-    return make_vec_env(
-        _raw_env,
-        config.n_envs,
-        seed=seed,
-        env_kwargs=env_kwargs,
-        vec_env_cls=vec_env_cls,
-        wrapper_class=_observe,
-        wrapper_kwargs=wrapper_kwargs,
-    )
+    return make_vec_env(_raw_env, config.n_envs, wrapper_class=_observe, wrapper_kwargs=wrapper_kwargs, **common)
 
 
 def _observe(env: gym.Env, world_model: str | None, image_size: int, frame_stack: int, repeat: int) -> gym.Env:

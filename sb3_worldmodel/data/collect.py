@@ -14,7 +14,6 @@ import functools
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import time
 import traceback
@@ -48,7 +47,7 @@ from sb3_worldmodel.data.rollouts import (
 from sb3_worldmodel.envs.factory import make_car_racing
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, check_output_dir, resolve_path
-from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
+from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, worker_context
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 
 PolicyLoader = Callable[[str], Any]
@@ -329,14 +328,12 @@ def _collect_in_process(spec: _CollectorSpec, todo: list[tuple[int, int]]) -> It
 
 
 def _collect_in_pool(spec: _CollectorSpec, todo: list[tuple[int, int]], workers: int) -> Iterator[dict[str, Any]]:
-    # spawn, not fork: the parent may already run torch/OpenMP threads, which a forked child can deadlock on.
     # ProcessPoolExecutor rather than multiprocessing.Pool: a worker that dies (OOM-killed, segfault) raises
     # BrokenProcessPool here instead of hanging the pool.
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    context = multiprocessing.get_context("spawn")
-    executor = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(spec,))
+    executor = ProcessPoolExecutor(workers, mp_context=worker_context(), initializer=_worker_init, initargs=(spec,))
     pending_tasks = iter(todo)
     running: dict[Any, tuple[int, int]] = {}
     try:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from dataclasses import dataclass
 
 from sb3_worldmodel.errors import UserError
 
 BACKENDS = ("process", "ray")
+WORKER_PRELOAD = ("sb3_worldmodel.agents.episodes", "sb3_worldmodel.data.collect", "stable_baselines3")
+"""Modules the forkserver imports once, so that each worker forked from it starts without importing them."""
 DEFAULT_TASK_TIMEOUT = 600.0  # seconds; a full 1000-step episode or rollout takes a few seconds on one core
 
 
@@ -59,3 +62,18 @@ def available_cpus() -> int:
 def default_workers(tasks: int) -> int:
     """One worker per CPU core, at most one per task."""
     return max(1, min(available_cpus(), tasks))
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """
+    The multiprocessing context of local worker pools: "forkserver" where the platform has it (as SB3's
+    SubprocVecEnv), else "spawn". Never plain "fork": the parent may already run torch/OpenMP threads, which a
+    forked child can deadlock on. The forkserver, started once per process by the first pool, imports
+    :data:`WORKER_PRELOAD` before any torch op runs; each worker forked from it then starts in milliseconds
+    instead of importing torch and SB3 afresh (several seconds a worker on a slow core, for every pool).
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(WORKER_PRELOAD))  # no effect once the server runs: it has them then
+    return context
