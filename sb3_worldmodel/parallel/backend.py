@@ -69,8 +69,8 @@ def worker_context() -> multiprocessing.context.BaseContext:
     The multiprocessing context of local worker pools: "forkserver" where the platform has it (as SB3's
     SubprocVecEnv), else "spawn". Never plain "fork": the parent may already run torch/OpenMP threads, which a
     forked child can deadlock on. The forkserver, started once per process by the first pool, imports
-    :data:`WORKER_PRELOAD` before any torch op runs; each worker forked from it then starts in milliseconds
-    instead of importing torch and SB3 afresh (several seconds a worker on a slow core, for every pool).
+    :data:`WORKER_PRELOAD` before any torch op runs; each worker forked from it then starts without importing
+    torch and SB3 afresh (about 10 s for a pool of 2 on this project's 2 slow cores; docs/performance.md).
     """
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")

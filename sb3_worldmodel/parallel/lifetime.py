@@ -8,6 +8,10 @@ Two mechanisms, called once at a worker's start by :func:`die_with_parent`:
 - everywhere, a daemon thread that polls ``os.getppid()`` and exits the worker once it changes (the parent died
   and the worker was handed to another process).
 
+A worker forked by a forkserver (:func:`~sb3_worldmodel.parallel.backend.worker_context`) has the forkserver for
+its OS parent, and the forkserver outlives a killed ``sb3-wm`` while any child of it lives; such a worker also
+watches the process that asked for it (:func:`die_with_parent_if_worker`).
+
 Files stay safe: every file is written under a temporary name and renamed when complete, so a worker killed
 mid-write leaves at most a temporary, which the next run removes or ignores.
 """
@@ -99,5 +103,5 @@ def _watch_pid(pid: int) -> None:
         while True:
             os.kill(pid, 0)
             time.sleep(WATCH_INTERVAL_S)
-    except ProcessLookupError:
+    except (ProcessLookupError, PermissionError):  # gone (PermissionError: its pid now belongs to another user)
         os._exit(1)
