@@ -111,7 +111,8 @@ def _episodes(path: Path) -> list[dict]:
 
 def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     out = tmp_path / "ppo"
-    train_agent("ppo", out, wm_path, config=SB3_TEST_CONFIG, timesteps=200, device="cpu", progress_bar=False)
+    config = {**SB3_TEST_CONFIG, "batch_size": 20}  # 8 gradient steps per update, not the paper's 32 (CI time)
+    train_agent("ppo", out, wm_path, config=config, timesteps=200, device="cpu", progress_bar=False)
     info = json.loads((out / "agent.json").read_text())
     assert info["algo"] == "ppo" and info["obs"] == "world_model" and info["status"] == "done"
     assert info["world_model"]["sha256"] and info["env_id"] and info["versions"]["sb3_worldmodel"]
@@ -137,7 +138,7 @@ def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     assert action.shape == (3,) and env.action_space.contains(action.astype(np.float32))
 
     # Rerunning with more timesteps resumes from the last checkpoint.
-    train_agent("ppo", out, wm_path, config=SB3_TEST_CONFIG, timesteps=320, device="cpu", progress_bar=False)
+    train_agent("ppo", out, wm_path, config=config, timesteps=320, device="cpu", progress_bar=False)
     assert json.loads((out / "agent.json").read_text())["progress"]["timesteps"] == 320
     assert len(_episodes(out / "episodes.csv")) == len(episodes) + 2
 

@@ -4,6 +4,9 @@ train cmaes and a small pipeline, then the same command again. The final artefac
 uninterrupted run's, bit for bit (every array and tensor, every loss and return). And the workers of a killed
 collect or evaluate must not outlive it.
 
+Only the killed runs need a process of their own: the uninterrupted reference runs and the resumed ones run
+``sb3_worldmodel.cli.main`` in the test process, on one torch thread like the killed ones (``OMP_NUM_THREADS=1``).
+
 The kill points are drawn from a seeded generator (``SB3WM_FAULT_SEED``, default 11); each kill comes at a random
 delay after a milestone of the run (its first rollout, epoch, generation or episode), so it lands mid-work.
 ``SB3WM_FAULT_LOG=FILE`` appends one JSON line per injected fault (the figures of docs/reliability.md).
@@ -11,6 +14,8 @@ delay after a milestone of the run (its first rollout, epoch, generation or epis
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import random
@@ -25,7 +30,12 @@ import numpy as np
 import pytest
 import torch
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc and uses kill -9")
+from sb3_worldmodel import cli as sb3_wm
+
+pytestmark = [
+    pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc and uses kill -9"),
+    pytest.mark.usefixtures("one_torch_thread"),
+]
 
 RNG = random.Random(int(os.environ.get("SB3WM_FAULT_SEED", "11")))
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "SDL_VIDEODRIVER": "dummy"}
@@ -35,11 +45,10 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "sb3_worldmodel.cli", *map(str, args)]
 
 
-def run(*args: str, timeout: int = 180) -> subprocess.CompletedProcess:
-    done = subprocess.run(cli(*args), env=ENV, capture_output=True, text=True, timeout=timeout)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "Traceback" not in done.stderr
-    return done
+def run(*args: str) -> None:
+    """`sb3-wm ARGS` to the end, in this process (an error exits non-zero or raises, failing the test)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        sb3_wm.main([str(arg) for arg in args])
 
 
 def descendants(pid: int) -> list[int]:
@@ -168,7 +177,7 @@ def csv_without_times(path: Path) -> list[list[str]]:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> dict[str, Path]:
+def reference(tmp_path_factory, one_torch_thread) -> dict[str, Path]:
     """Uninterrupted runs of every tool, each on the previous one's output."""
     root = tmp_path_factory.mktemp("reference")
     paths = {"root": root, "data": root / "data", "vae": root / "vae.pt", "wm": root / "wm.pt", "agent": root / "agent"}
@@ -303,10 +312,10 @@ def test_killed_pipeline_resumes_to_the_same_results(tmp_path):
     )
     args = ["pipeline", "--preset", "smoke", "--experiments", "2", "--config", settings, "--no-progress"]
     reference, resumed = tmp_path / "reference", tmp_path / "resumed"
-    run(*args, "--out", reference, timeout=300)
+    run(*args, "--out", reference)
     stages = resumed / "stages"
     record = kill_mid_run([*args, "--out", resumed], lambda: len(list(stages.glob("*.json"))) >= 2, "pipeline", 3.0)
-    run(*args, "--out", resumed, timeout=300)
+    run(*args, "--out", resumed)
     for path in sorted(reference.rglob("*.pt")):
         assert_same_checkpoint(path, resumed / path.relative_to(reference))
     evals = sorted(reference.rglob("eval.json"))

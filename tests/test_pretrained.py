@@ -98,11 +98,20 @@ def test_shipped_agents_play_their_recorded_first_episode_again(monkeypatch):
     from sb3_worldmodel.evaluate import evaluate_agent
 
     monkeypatch.delenv(PRETRAINED_ENV, raising=False)
-    for name, entry in manifest().items():
+    shipped = manifest()
+    best: dict[tuple[str, str], str] = {}  # (algorithm, world model) -> the best-scoring shipped agent
+    for name, entry in shipped.items():
         if entry["kind"] != "agent":
             continue
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         assert recorded["mean"] == pytest.approx(entry["score"]["mean"])
-        # one full episode per agent: its exact return, for one episode of CI time per shipped agent
+        pair = (json.loads((SHIPPED / name / "agent.json").read_text())["algo"], entry["world_model"])
+        if pair not in best or entry["score"]["mean"] > shipped[best[pair]]["score"]["mean"]:
+            best[pair] = name
+    assert len(best) >= 4
+    # One full episode for each code path (algorithm on world model), by its best agent: its exact return. The
+    # other agents' files are the ones their scores were measured on (their sha256 above).
+    for name in best.values():
+        recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         result = evaluate_agent(f"pretrained:{name}", episodes=1, seed=recorded["seeds"][0], workers=0)
         assert list(result.returns) == pytest.approx(recorded["returns"][:1], abs=1e-6), name

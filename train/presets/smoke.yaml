@@ -1,7 +1,8 @@
 # smoke: every stage of every experiment on toy sizes, for the tests (<= 3 minutes on 2 cores).
 # Its numbers mean nothing; it proves the plumbing.
 experiments: [1, 2, 3, 4, 5, 6]
-workers: 2
+workers: 1                 # one worker process per pool: the pools' plumbing at half the CPU (tests/test_evaluate.py
+                           # and tests/test_data.py check that 2 workers give the same results)
 wm1_rollouts: 3
 wm2_random_rollouts: 2
 wm2_policy_rollouts: 2
