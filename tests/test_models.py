@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
-from sb3_worldmodel import CheckpointError, ConvVAE, Preprocessing, WorldModel, gmm_nll, init_world_model, vae_loss
+from sb3_worldmodel import CheckpointError, ConvVAE, Preprocessing, WorldModel, cli, gmm_nll, init_world_model, vae_loss
 from sb3_worldmodel.models.checkpoint import FORMAT_VERSION, HASH_KEY, content_sha256, save_checkpoint
 from sb3_worldmodel.models.mdrnn import MDRNN, mdrnn_loss
 from sb3_worldmodel.models.vae import frames_to_tensor
@@ -182,14 +182,14 @@ def _shape_mismatch(path) -> None:
     torch.save(content, path)
 
 
-def test_cli_init_wm_and_bad_checkpoint_exit_2(tmp_path):
+def test_cli_init_wm_and_bad_checkpoint_exit_2(tmp_path, capsys):
     out = tmp_path / "wm.pt"
-    run = subprocess.run([sys.executable, "-m", "sb3_worldmodel.cli", "init-wm", "--out", str(out), "--seed", "1"])
-    assert run.returncode == 0 and WorldModel.load(out).provenance == {"trained": False, "seed": 1}
-    info = subprocess.run(
-        [sys.executable, "-m", "sb3_worldmodel.cli", "info", str(out)], capture_output=True, text=True
-    )
-    assert info.returncode == 0 and '"hidden_size": 256' in info.stdout
+    cli.main(["init-wm", "--out", str(out), "--seed", "1"])
+    assert WorldModel.load(out).provenance == {"trained": False, "seed": 1}
+    capsys.readouterr()
+    cli.main(["info", str(out)])
+    assert '"hidden_size": 256' in capsys.readouterr().out
+    # the real entry point in its own process: exit status 2 and one line, no traceback
     bad = tmp_path / "bad.pt"
     bad.write_text("not a model")
     run = subprocess.run([sys.executable, "-m", "sb3_worldmodel.cli", "info", str(bad)], capture_output=True, text=True)
