@@ -120,6 +120,22 @@ def test_cmaes_parallel_run_equals_resumed_serial_run(wm_path, tmp_path):
     assert len(result.returns) == 2 and result.seeds == [1_000_000, 1_000_001]
 
 
+def test_a_run_killed_after_its_last_generation_is_marked_done_on_rerun(wm_path, tmp_path):
+    """A kill between the last generation's saved state and the final agent.json leaves the folder as it was
+    at the start ("running", no progress); the rerun has no generation left to play and marks it done."""
+    config = {**CMAES_TEST_CONFIG, "popsize": 3, "eval_episodes": 1}
+    run = tmp_path / "run"
+    train_agent("cmaes", run, wm_path, config=config, generations=1, workers=0, progress_bar=False)
+    finished = json.loads((run / "agent.json").read_text())
+    killed = {**finished, "status": "running"}
+    killed["progress"] = {"generations": 0, "best_score": None, "best_generation": None, "env_frames": 0}
+    (run / "agent.json").write_text(json.dumps(killed))
+    train_agent("cmaes", run, wm_path, config=config, generations=1, workers=0, progress_bar=False)
+    again = json.loads((run / "agent.json").read_text())
+    assert again["status"] == "done" and again["progress"] == finished["progress"]
+    assert again["progress"]["generations"] == 1 and again["env_frames"] == finished["env_frames"] > 0
+
+
 def test_cmaes_refuses_to_resume_with_other_settings(wm_path, tmp_path):
     config = {**CMAES_TEST_CONFIG, "popsize": 3, "eval_episodes": 1}
     train_agent("cmaes", tmp_path / "run", wm_path, config=config, generations=1, workers=0, progress_bar=False)

@@ -162,6 +162,7 @@ def train_cmaes(
         state = _load_state(state_path, config, seed, dream)
         if state["generation"] >= config.generations:
             print(f"{out}: already trained for {state['generation']} generations; nothing to do")
+            _mark_done(out, state, dream)  # a run killed after its last generation's state was saved
             return out
     else:
         state = {
@@ -295,6 +296,12 @@ def train_cmaes(
     finally:
         bar.close()
         tb.close()
+    _mark_done(out, state, dream)
+    return out
+
+
+def _mark_done(out: Path, state: dict[str, Any], dream: DreamConfig | None) -> None:
+    """Record the finished run's progress and frame count in agent.json."""
     info = read_agent_info(out)
     info["status"] = "done"
     info["progress"] = _progress(state)
@@ -302,7 +309,6 @@ def train_cmaes(
     if dream is not None:
         info["dream_steps"] = state["dream_steps"]
     write_json(out / AGENT_FILE, info)
-    return out
 
 
 def _progress(state: dict[str, Any]) -> dict[str, Any]:
