@@ -20,6 +20,20 @@ def pytest_configure(config):
         torch.set_num_threads(1)
 
 
+SLOWEST_FIRST = ("test_pipeline.py", "test_faults.py", "test_parallel_ray.py", "test_pretrained.py", "test_agents.py")
+"""Modules that take a minute or more: collected first. pytest-xdist (``--dist loadscope --no-loadscope-reorder``)
+hands out whole modules in collection order, so these start first and the short modules fill in around them,
+instead of one of them running last on one core while the other idles."""
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item) -> int:
+        name = item.path.name
+        return SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST)
+
+    items.sort(key=rank)  # a stable sort: the order within each module, and among the others, stays
+
+
 @pytest.fixture(scope="session")
 def wm_path(tmp_path_factory) -> str:
     """An untrained world-model checkpoint (what `sb3-wm init-wm` writes)."""
