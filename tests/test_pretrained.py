@@ -110,7 +110,8 @@ def test_shipped_agents_play_their_recorded_first_episode_again(monkeypatch):
             best[pair] = name
     assert len(best) >= 4
     # One full episode for each code path (algorithm on world model), by its best agent: its exact return. The
-    # other agents' files are the ones their scores were measured on (their sha256 above).
+    # other agents' files are the ones their scores were measured on: test_shipped_models_match_their_manifest_and_load
+    # checks their sha256.
     for name in best.values():
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         result = evaluate_agent(f"pretrained:{name}", episodes=1, seed=recorded["seeds"][0], workers=0)
