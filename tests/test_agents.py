@@ -192,8 +192,10 @@ def test_skipped_tile_penalty_charges_tiles_left_behind_at_the_end():
 
 def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):
     tuned = load_config("ppo", "ppo_tuned")
-    assert tuned.use_sde and tuned.normalize_reward and tuned.lr_schedule == "linear" and tuned.no_progress_patience
+    assert tuned.use_sde and not tuned.normalize_reward and tuned.lr_schedule == "linear" and tuned.no_progress_patience
     small = {"n_steps": 40, "batch_size": 40, "n_epochs": 2, "no_progress_patience": 10, "timesteps": 160}
+    # ppo_tuned leaves reward normalisation off (results.md); on here, to test that resuming keeps its statistics
+    small["normalize_reward"] = True
     config = dataclasses.replace(tuned, **SB3_TEST_CONFIG, **small)
     out = tmp_path / "ppo_tuned"
     train_agent("ppo", out, wm_path, config=config, device="cpu", progress_bar=False)
