@@ -3,7 +3,7 @@
 # on 8 envs. Every lever below is a documented setting of PPOConfig; docs/results.md lists what each one measured.
 algo: ppo
 
-timesteps: 150000          # the learning rate falls linearly to 0 here; the best check was the last (results.md)
+timesteps: 150000          # the learning rate falls linearly to 0 here; seed 0's best check was its last (results.md)
 n_envs: 8
 n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
 batch_size: 128
@@ -23,7 +23,7 @@ use_sde: true              # gSDE: exploration noise that depends on the state, 
 sde_sample_freq: 4         # new exploration matrix every 4 steps
 log_std_init: -2.0         # gSDE's small initial noise
 
-normalize_reward: false    # no VecNormalize on the rewards: with it, seed 0 scored 317 at 100k steps, without 795 (results.md)
+normalize_reward: false    # no VecNormalize on the rewards: seed 0 checked 317 at 100k steps with it, 795 without (results.md)
 no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile ...
 no_progress_penalty: 100.0 # ... with a penalty of 100 on its last step, so that stopping is not a cheap way out
 
