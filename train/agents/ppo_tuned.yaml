@@ -7,7 +7,7 @@ timesteps: 150000          # the learning rate falls linearly to 0 here; seed 0'
 n_envs: 8
 n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
 batch_size: 128
-n_epochs: 10
+n_epochs: 10               # 5 was tried on seeds 1 and 2: better on one, worse on the other (results.md)
 learning_rate: 3.0e-4
 lr_schedule: linear        # 3e-4 -> 0 over the run
 gamma: 0.99
