@@ -3,7 +3,7 @@
 # on 8 envs. Every lever below is a documented setting of PPOConfig; docs/results.md lists what each one measured.
 algo: ppo
 
-timesteps: 150000          # the learning rate falls linearly to 0 here; 300000 lifted seed 1 (899.2 over 100), not seed 2 (results.md)
+timesteps: 300000          # the learning rate falls linearly to 0 here; 3 runs: 801.5 mean over 100 episodes (150000: 658.6)
 n_envs: 8
 n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
 batch_size: 128
