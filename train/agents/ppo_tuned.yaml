@@ -4,9 +4,9 @@
 algo: ppo
 
 timesteps: 300000          # the learning rate falls linearly to 0 here; 3 runs: 801.5 mean over 100 episodes (150000: 658.6)
-n_envs: 8
+n_envs: 8                  # 4 on seed 1: 276.0 on 30 tracks at 100k against 371.2 (results.md)
 n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
-batch_size: 128            # 256 on seed 1: 814.8 on 30 tracks at 100k against 371.2 (one seed so far; results.md)
+batch_size: 128            # 256 over 3 seeds at 150k: 650.1 mean over 100 episodes against 658.6 (results.md)
 n_epochs: 10               # 5 was tried on seeds 1 and 2: better on one, worse on the other (results.md)
 learning_rate: 3.0e-4
 lr_schedule: linear        # 3e-4 -> 0 over the run
