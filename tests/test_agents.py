@@ -416,6 +416,14 @@ def test_clip_brake_training_env_feeds_the_world_model_car_racing_actions(wm_pat
     venv.close()
 
 
+def test_tqc_tuned_is_sac_tuned_with_distributional_critics():
+    sac, tqc = load_config("sac", "sac_tuned"), load_config("tqc", "tqc_tuned")
+    shared = {f.name for f in dataclasses.fields(sac)} & {f.name for f in dataclasses.fields(tqc)}
+    differing = {name for name in shared if getattr(sac, name) != getattr(tqc, name)}
+    assert not differing, f"tqc_tuned drifted from sac_tuned in {sorted(differing)}"
+    assert tqc == load_config("tqc", {**{name: getattr(sac, name) for name in shared}})
+
+
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
     tuned = load_config("sac", "sac_tuned")
     assert tuned.action_map == "clip_brake" and tuned.no_progress_penalty > 0 and tuned.gradient_steps == 2
