@@ -379,6 +379,20 @@ def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, wm_path
         load_config(algo, {"ent_coef": "lots"})
 
 
+def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    out = tmp_path / "sac"
+    config = {**SB3_TEST_CONFIG, "learning_starts": 20, "batch_size": 16, "buffer_size": 1000, "eval_every": 40}
+    config["save_replay_buffer"] = True
+    train_agent("sac", out, wm_path, config=config, timesteps=40, device="cpu", progress_bar=False)
+    assert load_from_pkl(out / "replay_buffer.pkl").pos == 20  # 40 steps of 2 envs: 20 rows of 2 transitions
+    train_agent("sac", out, wm_path, config=config, timesteps=80, device="cpu", progress_bar=False)
+    buffer = load_from_pkl(out / "replay_buffer.pkl")
+    assert buffer.pos == 40, "the resumed run started from an empty buffer"
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
 def test_clip_brake_actions_map_the_agent_box_to_car_racing():
     from sb3_worldmodel.envs import clip_brake_actions
 

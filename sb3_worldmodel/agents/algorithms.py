@@ -240,6 +240,8 @@ class OffPolicyConfig(SB3AgentConfig):
     """Generalised state-dependent exploration (gSDE) instead of independent Gaussian noise."""
     sde_sample_freq: int = -1
     """With gSDE: resample the exploration matrix every this many steps (-1: once per rollout)."""
+    save_replay_buffer: bool = False
+    """Save the replay buffer with each checkpoint so a resumed run keeps it (large: ~0.7 GB at 300,000 [z, h])."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

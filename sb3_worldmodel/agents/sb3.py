@@ -137,9 +137,10 @@ def _restore_vec_normalize(stats: Path, env):
 
 def save_checkpoint(model, agent_dir: Path, config: SB3AgentConfig, algo: str) -> None:
     """The checkpoint a rerun resumes from: the model and, where used, replay buffer and reward statistics."""
-    model.save(agent_dir / MODEL_FILES[algo]["last"])
+    # Atomic, so that a run killed while saving resumes from the previous checkpoint, never from half a file.
+    atomic_write(agent_dir / MODEL_FILES[algo]["last"], model.save)
     if getattr(config, "save_replay_buffer", False):
-        model.save_replay_buffer(agent_dir / REPLAY_BUFFER_FILE)
+        atomic_write(agent_dir / REPLAY_BUFFER_FILE, model.save_replay_buffer)
     normalizer = model.get_vec_normalize_env()
     if normalizer is not None:
         atomic_write(agent_dir / VEC_NORMALIZE_FILE, lambda tmp: normalizer.save(str(tmp)))
