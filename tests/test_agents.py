@@ -391,6 +391,13 @@ def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):
     buffer = load_from_pkl(out / "replay_buffer.pkl")
     assert buffer.pos == 40, "the resumed run started from an empty buffer"
     assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+    damages = (("replay_buffer.pkl", "resume with an empty replay buffer"), ("model.zip", "start the run afresh"))
+    for damaged, advice in damages:
+        kept = (out / damaged).read_bytes()
+        (out / damaged).write_bytes(kept[: len(kept) // 2])
+        with pytest.raises(UserError, match=f"checkpoint '.*{damaged}': unreadable .*delete it to {advice}"):
+            train_agent("sac", out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+        (out / damaged).write_bytes(kept)
 
 
 def test_clip_brake_actions_map_the_agent_box_to_car_racing():
@@ -435,7 +442,7 @@ def test_tqc_tuned_is_sac_tuned_with_distributional_critics():
     shared = {f.name for f in dataclasses.fields(sac)} & {f.name for f in dataclasses.fields(tqc)}
     differing = {name for name in shared if getattr(sac, name) != getattr(tqc, name)}
     assert not differing, f"tqc_tuned drifted from sac_tuned in {sorted(differing)}"
-    assert tqc == load_config("tqc", {**{name: getattr(sac, name) for name in shared}})
+    assert tqc == load_config("tqc", {name: getattr(sac, name) for name in shared})
 
 
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):

@@ -9,6 +9,7 @@ import csv
 import math
 import os
 import shutil
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +128,14 @@ def _observe(env: gym.Env, world_model: str | None, image_size: int, frame_stack
     return repeat_actions(env, repeat)
 
 
+def _load_checkpoint_file(path: Path, load, then: str):
+    """``load(path)``, with a damaged file reported in one line that says what deleting it does (``then``)."""
+    try:
+        return load(path)
+    except Exception as exc:  # a damaged zip or pickle raises many kinds
+        raise UserError(f"checkpoint '{path}': unreadable ({exc}); delete it to {then}") from None
+
+
 def _restore_vec_normalize(stats: Path, env):
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -199,10 +208,11 @@ def train_sb3(
             stats = out_dir / VEC_NORMALIZE_FILE
             if config.normalize_reward and stats.is_file():
                 env = _restore_vec_normalize(stats, env)
-            model = entry.sb3_class.load(model_path, env=env, device=torch_device)
+            load = partial(entry.sb3_class.load, env=env, device=torch_device)
+            model = _load_checkpoint_file(model_path, load, "start the run afresh")
             replay = out_dir / REPLAY_BUFFER_FILE
             if replay.is_file() and hasattr(model, "load_replay_buffer"):
-                model.load_replay_buffer(replay)
+                _load_checkpoint_file(replay, model.load_replay_buffer, "resume with an empty replay buffer")
             if entry.resumed is not None:
                 entry.resumed(model, config)
         else:
