@@ -225,6 +225,49 @@ def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_p
     assert result.lengths[0] == 50
 
 
+def test_normalize_obs_scales_z_h_alike_in_training_selection_and_acting(wm_path, tmp_path):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_worldmodel.agents.normalization import ObservationStats
+
+    config = {**SB3_TEST_CONFIG, "n_steps": 40, "batch_size": 40, "n_epochs": 1, "normalize_obs": True}
+    out = tmp_path / "ppo_norm"
+    train_agent("ppo", out, wm_path, config=config, timesteps=160, device="cpu", progress_bar=False)
+    last, best = ObservationStats.load(out / "obs_stats.npz"), ObservationStats.load(out / "best_obs_stats.npz")
+    assert last.mean.shape == (288,) and last.clip == 10.0 and np.all(last.var > 0)
+
+    def saved_rms():
+        env = make_training_env(PPOConfig(n_envs=1), wm_path, 0)
+        rms = VecNormalize.load(str(out / "vec_normalize.pkl"), env).obs_rms
+        env.close()
+        return rms
+
+    np.testing.assert_allclose(last.mean, saved_rms().mean)  # the .npz holds what training used
+    count = saved_rms().count
+
+    obs = np.random.default_rng(0).normal(scale=0.3, size=(5, 288)).astype(np.float32)
+    for which, stats in (("best", best), ("last", last)):
+        agent = load_agent(out, which=which)
+        model = PPO.load(out / ("best_model.zip" if which == "best" else "model.zip"), device="cpu")
+        acted = agent.predict(obs)[0]
+        np.testing.assert_array_equal(acted, model.predict(stats.normalize(obs), deterministic=True)[0])
+        assert not np.array_equal(acted, model.predict(obs, deterministic=True)[0])
+    # resuming goes on from the saved statistics
+    train_agent("ppo", out, wm_path, config={**config, "timesteps": 240}, device="cpu", progress_bar=False)
+    assert saved_rms().count > count + 79
+    assert len(evaluate_agent(out, episodes=1, workers=0, max_episode_steps=20).returns) == 1
+
+    (out / "best_obs_stats.npz").unlink()
+    with pytest.raises(UserError, match="best_obs_stats.npz is missing"):
+        load_agent(out)
+    (out / "obs_stats.npz").write_bytes(b"not an npz")
+    with pytest.raises(UserError, match="obs_stats.npz': unreadable"):
+        load_agent(out, which="last")
+    with pytest.raises(UserError, match="normalize_obs: only for"):
+        make_training_env(PPOConfig(normalize_obs=True), None, 0)
+
+
 def test_action_repeat_steps_the_env_k_times_and_sums_the_rewards(wm_path):
     from sb3_worldmodel.envs import ActionRepeat
     from sb3_worldmodel.wrappers import WorldModelObsWrapper

@@ -59,7 +59,11 @@ class SB3AgentConfig(AgentConfig):
     lr_schedule: str = "constant"
     """"constant", or "linear": from learning_rate down to 0 at the last timestep."""
     normalize_reward: bool = False
-    """Train on rewards scaled by a running estimate of the return's std (VecNormalize; observations untouched)."""
+    """Train on rewards scaled by a running estimate of the return's std (VecNormalize)."""
+    normalize_obs: bool = False
+    """Scale each [z, h] feature by its running mean and std (VecNormalize, clipped at 10); the statistics are saved
+    with each model file (``obs_stats.npz``, ``best_obs_stats.npz``) and applied wherever the agent acts. Not for
+    pixels."""
     no_progress_penalty: NonNegative[float] = 0.0
     """Training episodes only: subtracted from the reward of the step at which no_progress_patience ends one."""
     action_repeat: Positive[int] = 1

@@ -9,7 +9,10 @@ The agent folder that ``sb3-wm train`` writes, and :func:`load_agent`, which reb
     selection.csv       model-selection evaluations (fixed seeds)
     best_candidate.npz  best single candidate of any generation, on its generation's tracks (CMA-ES)
     es_state.pkl        pickled CMA-ES state, for resuming (CMA-ES)
-    replay_buffer.pkl   with save_replay_buffer: the replay buffer of the last checkpoint (DDPG)
+    replay_buffer.pkl   with save_replay_buffer: the replay buffer of the last checkpoint (DDPG, SAC, TQC)
+    vec_normalize.pkl   with normalize_reward / normalize_obs: the pickled VecNormalize, for resuming (SB3)
+    obs_stats.npz       with normalize_obs: the observation scaling of model.zip; best_obs_stats.npz, of
+                        best_model.zip (SB3)
     tb/                 TensorBoard logs
     eval.json           written by ``sb3-wm evaluate``
 """
@@ -23,6 +26,7 @@ import os
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +37,7 @@ import torch
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig
+from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import (
     ALGOS,
@@ -197,12 +202,14 @@ class Agent:
         world_model: Any = None,
         agent_dir: Path | None = None,
         which: str | None = None,
+        normalize: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.info = info
         self.policy = policy
         self.world_model = world_model
         self.agent_dir = agent_dir
         self.which = which
+        self.normalize = normalize
 
     @property
     def algo(self) -> str:
@@ -236,6 +243,8 @@ class Agent:
         deterministic: bool = True,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Action(s) for one observation or a batch, like SB3's ``model.predict``: returns (action, state)."""
+        if self.normalize is not None:
+            observation = self.normalize(observation)
         return self.policy.predict(observation, state=state, episode_start=episode_start, deterministic=deterministic)
 
     def __repr__(self) -> str:
@@ -269,7 +278,7 @@ def load_agent(
         world_model = load_world_model(wm_path, device)
         if info["algo"] in SB3_ALGORITHMS:
             _check_observation_size(agent_dir, model_path, _saved_observation_size(model_path), wm_path, world_model)
-    custom_objects = None
+    custom_objects, normalize = None, None
     if info["algo"] in SB3_ALGORITHMS:
         # Acting needs no pickled object of the model file: the spaces come from the env the agent runs on.
         env = Agent(info, None, world_model).make_env()
@@ -277,10 +286,12 @@ def load_agent(
         pixels = info["obs"] == OBS_PIXELS
         custom_objects = acting_objects(info["algo"], config, env.observation_space, env.action_space, pixels)
         env.close()
+        if getattr(config, "normalize_obs", False):
+            normalize = ObservationStats.load(agent_dir / OBS_STATS_FILES[which]).normalize
     policy = load_policy(info["algo"], model_path, device, custom_objects)
     if world_model is not None and info["algo"] not in SB3_ALGORITHMS:
         _check_observation_size(agent_dir, model_path, getattr(policy, "obs_size", None), wm_path, world_model)
-    return Agent(info, policy, world_model, agent_dir, which)
+    return Agent(info, policy, world_model, agent_dir, which, normalize)
 
 
 def _saved_observation_size(model_path: Path) -> int | None:

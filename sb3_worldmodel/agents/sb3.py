@@ -31,6 +31,7 @@ from sb3_worldmodel.agents.folder import (
     train_env_seed,
     truncate_csv,
 )
+from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.dream import DreamConfig, WorldModelDreamVecEnv
@@ -46,7 +47,8 @@ from sb3_worldmodel.wrappers import VecWorldModel, WorldModelObsWrapper, load_wo
 
 REPLAY_BUFFER_FILE = "replay_buffer.pkl"
 VEC_NORMALIZE_FILE = "vec_normalize.pkl"
-"""The reward normaliser's running statistics (``normalize_reward``), for resuming; acting never needs them."""
+"""The VecNormalize of ``normalize_reward`` / ``normalize_obs``, pickled, for resuming; acting reads the observation
+statistics from their ``.npz`` (:data:`~sb3_worldmodel.agents.normalization.OBS_STATS_FILES`)."""
 
 
 def _raw_env(**kwargs: Any):
@@ -66,11 +68,13 @@ def make_training_env(
     The SB3 training VecEnv: raw frames (Monitor-wrapped, so infos carry episode returns) -> [z, h] or pixels; with
     ``dream``, ``n_envs`` batched dreams of the world model (VecMonitor-wrapped).
     """
+    if config.normalize_obs and world_model is None:
+        raise UserError("normalize_obs: only for [z, h] observations (pixel policies scale their images themselves)")
     env = map_vec_actions(_make_observing_env(config, world_model, seed, device, dream), config.action_map)
-    if config.normalize_reward:
+    if config.normalize_reward or config.normalize_obs:
         from stable_baselines3.common.vec_env import VecNormalize
 
-        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.gamma)
+        env = VecNormalize(env, norm_obs=config.normalize_obs, norm_reward=config.normalize_reward, gamma=config.gamma)
     return env
 
 
@@ -153,6 +157,8 @@ def save_checkpoint(model, agent_dir: Path, config: SB3AgentConfig, algo: str) -
     normalizer = model.get_vec_normalize_env()
     if normalizer is not None:
         atomic_write(agent_dir / VEC_NORMALIZE_FILE, lambda tmp: normalizer.save(str(tmp)))
+        if normalizer.norm_obs:
+            ObservationStats.of(normalizer).save(agent_dir / OBS_STATS_FILES["last"])
 
 
 def build_model(algo: str, config: SB3AgentConfig, env, pixels: bool, seed: int, device, tensorboard_log: str):
@@ -206,7 +212,7 @@ def train_sb3(
         if done_steps:
             entry = SB3_ALGORITHMS[algo]
             stats = out_dir / VEC_NORMALIZE_FILE
-            if config.normalize_reward and stats.is_file():
+            if (config.normalize_reward or config.normalize_obs) and stats.is_file():
                 env = _restore_vec_normalize(stats, env)
             load = partial(entry.sb3_class.load, env=env, device=torch_device)
             model = _load_checkpoint_file(model_path, load, "start the run afresh")
@@ -339,7 +345,9 @@ class ModelSelectionCallback(BaseCallback):
             world_model = None
             if self.info["obs"] == OBS_WORLD_MODEL:
                 world_model = load_world_model(resolve_world_model(self.info, self.agent_dir, False), "cpu")
-            self._agent = Agent(self.info, self.model, world_model, self.agent_dir, "current")
+            normalizer = self.model.get_vec_normalize_env() if self.config.normalize_obs else None
+            normalize = None if normalizer is None else normalizer.normalize_obs  # the statistics as they are now
+            self._agent = Agent(self.info, self.model, world_model, self.agent_dir, "current", normalize)
 
     def _on_step(self) -> bool:
         self.train_frames += sum(info.get("frames", 1) for info in self.locals["infos"])
@@ -377,6 +385,9 @@ class ModelSelectionCallback(BaseCallback):
             self.best_score = mean
             best = self.agent_dir / files["best"]
             atomic_write(best, lambda tmp: shutil.copyfile(last, tmp))
+            if self.config.normalize_obs:  # the winner acts with the statistics it was checked with
+                stats = self.agent_dir / OBS_STATS_FILES["last"]
+                atomic_write(self.agent_dir / OBS_STATS_FILES["best"], lambda tmp: shutil.copyfile(stats, tmp))
         self._last_eval = self.num_timesteps
         row = [self.num_timesteps, mean, float(returns.std()), float(returns.min()), float(returns.max())]
         self._writer.writerow([*row, self.best_score])
