@@ -234,8 +234,8 @@ def test_normalize_obs_scales_z_h_alike_in_training_selection_and_acting(wm_path
     config = {**SB3_TEST_CONFIG, "n_steps": 40, "batch_size": 40, "n_epochs": 1, "normalize_obs": True}
     out = tmp_path / "ppo_norm"
     train_agent("ppo", out, wm_path, config=config, timesteps=160, device="cpu", progress_bar=False)
-    last, best = ObservationStats.load(out / "obs_stats.npz"), ObservationStats.load(out / "best_obs_stats.npz")
-    assert last.mean.shape == (288,) and last.clip == 10.0 and np.all(last.var > 0)
+    last, best = (ObservationStats.load(out / name, (288,)) for name in ("obs_stats.npz", "best_obs_stats.npz"))
+    assert last.clip == 10.0 and np.all(last.var > 0)
 
     def saved_rms():
         env = make_training_env(PPOConfig(n_envs=1), wm_path, 0)
@@ -257,7 +257,19 @@ def test_normalize_obs_scales_z_h_alike_in_training_selection_and_acting(wm_path
     train_agent("ppo", out, wm_path, config={**config, "timesteps": 240}, device="cpu", progress_bar=False)
     assert saved_rms().count > count + 79
     assert len(evaluate_agent(out, episodes=1, workers=0, max_episode_steps=20).returns) == 1
+    # without its statistics the run cannot resume: the policy reads scaled observations
+    longer = {**config, "timesteps": 320}
+    saved = (out / "vec_normalize.pkl").read_bytes()
+    (out / "vec_normalize.pkl").write_bytes(saved[:100])
+    with pytest.raises(UserError, match=r"vec_normalize.pkl': unreadable .*start the run afresh"):
+        train_agent("ppo", out, wm_path, config=longer, device="cpu", progress_bar=False)
+    (out / "vec_normalize.pkl").unlink()
+    with pytest.raises(UserError, match="vec_normalize.pkl': missing, and the policy was trained on"):
+        train_agent("ppo", out, wm_path, config=longer, device="cpu", progress_bar=False)
 
+    ObservationStats(best.mean[:10], best.var[:10], 10.0, 1e-8).save(out / "best_obs_stats.npz")
+    with pytest.raises(UserError, match=r"mean \(10,\) and var \(10,\), for observations of shape \(288,\)"):
+        load_agent(out)
     (out / "best_obs_stats.npz").unlink()
     with pytest.raises(UserError, match="best_obs_stats.npz is missing"):
         load_agent(out)

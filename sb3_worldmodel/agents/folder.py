@@ -287,7 +287,8 @@ def load_agent(
         custom_objects = acting_objects(info["algo"], config, env.observation_space, env.action_space, pixels)
         env.close()
         if getattr(config, "normalize_obs", False):
-            normalize = ObservationStats.load(agent_dir / OBS_STATS_FILES[which]).normalize
+            stats = ObservationStats.load(agent_dir / OBS_STATS_FILES[which], env.observation_space.shape)
+            normalize = stats.normalize
     policy = load_policy(info["algo"], model_path, device, custom_objects)
     if world_model is not None and info["algo"] not in SB3_ALGORITHMS:
         _check_observation_size(agent_dir, model_path, getattr(policy, "obs_size", None), wm_path, world_model)

@@ -53,8 +53,8 @@ class ObservationStats:
         atomic_write(path, write)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> ObservationStats:
-        """:raises UserError: the file is missing or is not a set of observation statistics"""
+    def load(cls, path: str | os.PathLike, shape: tuple[int, ...]) -> ObservationStats:
+        """:raises UserError: the file is missing, or is not a set of statistics of observations of ``shape``"""
         path = Path(path)
         if not path.is_file():
             raise UserError(f"agent folder '{path.parent}': {path.name} is missing (the agent normalises observations)")
@@ -63,6 +63,9 @@ class ObservationStats:
                 stats = cls(data["mean"], data["var"], float(data["clip"]), float(data["epsilon"]))
         except Exception as exc:  # a damaged zip raises many kinds
             raise UserError(f"observation statistics '{path}': unreadable ({exc})") from None
-        if stats.mean.shape != stats.var.shape or stats.mean.ndim != 1:
-            raise UserError(f"observation statistics '{path}': mean {stats.mean.shape} and var {stats.var.shape}")
+        if stats.mean.shape != tuple(shape) or stats.var.shape != tuple(shape):
+            raise UserError(
+                f"observation statistics '{path}': mean {stats.mean.shape} and var {stats.var.shape}, "
+                f"for observations of shape {tuple(shape)}"
+            )
         return stats

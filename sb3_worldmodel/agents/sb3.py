@@ -212,8 +212,18 @@ def train_sb3(
         if done_steps:
             entry = SB3_ALGORITHMS[algo]
             stats = out_dir / VEC_NORMALIZE_FILE
+            if config.normalize_obs and not stats.is_file():
+                raise UserError(
+                    f"checkpoint '{stats}': missing, and the policy was trained on observations scaled by it; "
+                    "delete model.zip to start the run afresh"
+                )
             if (config.normalize_reward or config.normalize_obs) and stats.is_file():
-                env = _restore_vec_normalize(stats, env)
+                then = (
+                    "start the run afresh (with model.zip)"
+                    if config.normalize_obs
+                    else "resume with new reward statistics"
+                )
+                env = _load_checkpoint_file(stats, partial(_restore_vec_normalize, env=env), then)
             load = partial(entry.sb3_class.load, env=env, device=torch_device)
             model = _load_checkpoint_file(model_path, load, "start the run afresh")
             replay = out_dir / REPLAY_BUFFER_FILE
