@@ -502,8 +502,13 @@ def bench_train(
 
             env_rate = _best_rate(random_steps, 1 if quick else 2)
             report.add(section, "env + world model (random actions)", env_rate, "steps/s", "the ceiling")
-            for label, name in (("PPO, the paper's settings", None), ("PPO, ppo_tuned", "ppo_tuned")):
-                config = load_config("ppo", name, n_envs=n_envs)
+            ppo_runs = (
+                ("PPO, the paper's settings", None, True),
+                ("PPO, the paper's settings, fused_adam false", None, False),
+                ("PPO, ppo_tuned", "ppo_tuned", True),
+            )
+            for label, name, fused in ppo_runs:
+                config = load_config("ppo", name, n_envs=n_envs, fused_adam=fused)
                 # the env above has no reward normaliser; quick runs take one short rollout
                 config = dataclasses.replace(config, normalize_reward=False, **({"n_steps": 16} if quick else {}))
                 per_update = config.n_steps * n_envs
@@ -521,14 +526,21 @@ def bench_train(
         try:
             count = 5 if quick else gradient_steps
             filled = 30 if quick else 300
-            for algo in ("ddpg", "sac", "tqc"):
-                config = load_config(algo, None, n_envs=1, vec_env="dummy", batch_size=256, learning_starts=filled)
+            for label, algo, fused in (
+                ("DDPG", "ddpg", True),
+                ("DDPG, fused_adam false", "ddpg", False),
+                ("SAC", "sac", True),
+                ("TQC", "tqc", True),
+            ):
+                config = load_config(
+                    algo, None, n_envs=1, vec_env="dummy", batch_size=256, learning_starts=filled, fused_adam=fused
+                )
                 model = build_model(algo, dataclasses.replace(config, buffer_size=2_000), env, False, 0, "cpu", None)
                 model.learn(filled)  # random actions into the buffer; learning starts after them
                 start = time.perf_counter()
                 model.train(gradient_steps=count, batch_size=256)
                 ms = 1000 * (time.perf_counter() - start) / count
-                report.add(section, algo.upper(), ms, "ms / gradient step", f"{1000 / ms:.0f} gradient steps/s")
+                report.add(section, label, ms, "ms / gradient step", f"{1000 / ms:.0f} gradient steps/s")
         finally:
             env.close()
 

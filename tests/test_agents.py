@@ -356,11 +356,28 @@ def test_dropping_optimizer_state_keeps_the_policy_and_shrinks_the_file(algo, wm
     model = SB3_ALGORITHMS[algo].sb3_class.load(out / "best_model.zip", device="cpu")
     optimizers = [model.policy.optimizer] if algo == "ppo" else [model.actor.optimizer, model.critic.optimizer]
     assert all(not optimizer.state for optimizer in optimizers)  # Adam starts afresh from here
+    eps = 1e-5 if algo == "ppo" else 1e-8  # SB3's own choice for each policy, kept beside fused_adam
+    assert all(optimizer.defaults["fused"] and optimizer.defaults["eps"] == eps for optimizer in optimizers)
     assert optimizers[0].param_groups[0]["lr"] > 0
     (out / "not_a_model.zip").write_text("text")
     with pytest.raises(UserError, match="not_a_model.zip': not a readable SB3 model file"):
         drop_optimizer_state(out / "not_a_model.zip")
     assert (out / "not_a_model.zip").read_text() == "text"
+
+
+def test_fused_adam_is_a_setting_of_every_sb3_algorithm():
+    from types import SimpleNamespace
+
+    from gymnasium import spaces
+
+    from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
+
+    env = SimpleNamespace(action_space=spaces.Box(-1, 1, (3,)), observation_space=spaces.Box(-1, 1, (288,)))
+    for algo, entry in SB3_ALGORITHMS.items():
+        eps = 1e-5 if algo == "ppo" else 1e-8
+        for fused, expected in ((True, {"eps": eps, "fused": True}), (False, {"eps": eps})):
+            kwargs = entry.make_kwargs(load_config(algo, {"fused_adam": fused}), env, False)
+            assert kwargs["policy_kwargs"]["optimizer_kwargs"] == expected, (algo, fused)
 
 
 def test_ddpg_on_world_model_has_the_paper_networks_and_evaluates(wm_path, tmp_path):

@@ -129,11 +129,17 @@ def _replay_kwargs(config: DDPGConfig | OffPolicyConfig) -> dict[str, Any]:
     }
 
 
-def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool) -> dict[str, Any]:
+def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool, adam_eps: float) -> dict[str, Any]:
+    # adam_eps: SB3's own choice per policy (1e-5 for PPO's, torch's 1e-8 for the off-policy ones), which SB3 only
+    # fills in when no optimizer_kwargs are given
+    optimizer_kwargs: dict[str, Any] = {"eps": adam_eps}
+    if config.fused_adam:
+        optimizer_kwargs["fused"] = True
     return {
         "activation_fn": nn.ReLU,  # the paper's hidden layers are ReLU (SB3's PPO default is tanh)
         "features_extractor_class": PixelEncoderCNN if pixels else WorldModelExtractor,
         "features_extractor_kwargs": {"features_dim": config.features_dim},
+        "optimizer_kwargs": optimizer_kwargs,
     }
 
 
@@ -156,7 +162,7 @@ def ppo_kwargs(config: PPOConfig, env: Any, pixels: bool) -> dict[str, Any]:
     rollout = config.n_steps * config.n_envs
     if rollout % config.batch_size:
         raise UserError(f"ppo config: n_steps x n_envs = {rollout} is not a multiple of batch_size {config.batch_size}")
-    policy_kwargs = _shared_policy_kwargs(config, pixels)
+    policy_kwargs = _shared_policy_kwargs(config, pixels, adam_eps=1e-5)
     policy_kwargs.update(
         net_arch={"pi": list(config.pi_arch), "vf": list(config.vf_arch)},
         share_features_extractor=config.share_features_extractor,
@@ -197,7 +203,7 @@ def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
         decay=config.noise_decay,
         min_scale=config.noise_scale_min,
     )
-    policy_kwargs = _shared_policy_kwargs(config, pixels)
+    policy_kwargs = _shared_policy_kwargs(config, pixels, adam_eps=1e-8)
     policy_kwargs.update(
         net_arch={"pi": list(config.pi_arch), "qf": list(config.qf_arch)},
         action_embed_dim=config.action_embed_dim,
@@ -267,7 +273,7 @@ class TQCConfig(OffPolicyConfig):
 
 def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[str, Any]:
     """SAC's (and TQC's) constructor arguments: the 512 features layer, then SB3's heads."""
-    policy_kwargs = _shared_policy_kwargs(config, pixels)
+    policy_kwargs = _shared_policy_kwargs(config, pixels, adam_eps=1e-8)
     policy_kwargs["net_arch"] = {"pi": list(config.pi_arch), "qf": list(config.qf_arch)}
     ent_coef: str | float = config.ent_coef if config.ent_coef.startswith("auto") else float(config.ent_coef)
     kwargs = {

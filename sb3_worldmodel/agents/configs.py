@@ -85,6 +85,10 @@ class SB3AgentConfig(AgentConfig):
     """Pixel baselines: side of the grayscale frames."""
     frame_stack: Positive[int] = 2
     """Pixel baselines: stacked frames."""
+    fused_adam: bool = True
+    """Adam as torch's fused kernel (``fused=True``: one pass over each parameter instead of one per operation),
+    the same update up to float rounding; at the paper's minibatches of 5 a gradient step costs about half. false:
+    torch's default Adam, as runs before this setting trained."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -16,6 +16,7 @@ gradient_steps: -1         # ... with one gradient step per transition collected
 learning_starts: 1000      # not in the paper: random actions for the first 1000 steps
 tau: 0.005                 # not in the paper: SB3's soft target update
 gamma: 0.99                # not in the paper: SB3's default
+fused_adam: true           # not in the paper: torch's fused Adam kernel, the same update, faster
 
 # Exploration: "a Brownian noise process ... scale reduced from 1.0 to a minimum of 0.1 at a decay rate of 0.99
 # after each episode" -> DecayingOUNoise as action_noise (one per env, each decaying with its own episodes).

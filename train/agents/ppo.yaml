@@ -19,6 +19,7 @@ gamma: 0.99                # not in the paper: SB3's default
 gae_lambda: 0.95           # not in the paper: SB3's default
 vf_coef: 0.5               # not in the paper: SB3's default
 max_grad_norm: 0.5         # not in the paper: SB3's default
+fused_adam: true           # not in the paper: torch's fused Adam kernel, the same update, faster
 
 # Networks: policy_kwargs of SB3's ActorCriticPolicy.
 features_dim: 512          # "single layer of size 512" (ReLU): WorldModelExtractor = Linear(288 -> 512) + ReLU;
