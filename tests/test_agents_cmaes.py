@@ -226,3 +226,15 @@ def test_cmaes_tiles_is_cmaes_tuned_with_the_skipped_tile_charge():
     tuned, tiles = load_config("cmaes", "cmaes_tuned"), load_config("cmaes", "cmaes_tiles")
     assert tuned.skipped_tile_penalty == 0.0 and tiles.skipped_tile_penalty == 30.0
     assert dataclasses.replace(tiles, skipped_tile_penalty=0.0) == tuned
+
+
+def test_cmaes_pop24_is_cmaes_tiles_with_pycmas_default_population():
+    import dataclasses
+    import math
+
+    from sb3_worldmodel.agents import load_config
+
+    tiles, pop24 = load_config("cmaes", "cmaes_tiles"), load_config("cmaes", "cmaes_pop24")
+    n_params = 288 * 3 + 3  # the linear controller on [z, h]
+    assert pop24.popsize == 4 + int(3 * math.log(n_params)) == 24
+    assert dataclasses.replace(pop24, popsize=tiles.popsize) == tiles
