@@ -230,11 +230,13 @@ def test_cmaes_tiles_is_cmaes_tuned_with_the_skipped_tile_charge():
 
 def test_cmaes_pop24_is_cmaes_tiles_with_pycmas_default_population():
     import dataclasses
-    import math
+
+    import cma
 
     from sb3_worldmodel.agents import load_config
+    from sb3_worldmodel.agents.controller import LinearController
 
     tiles, pop24 = load_config("cmaes", "cmaes_tiles"), load_config("cmaes", "cmaes_pop24")
-    n_params = 288 * 3 + 3  # the linear controller on [z, h]
-    assert pop24.popsize == 4 + int(3 * math.log(n_params)) == 24
+    pycma_default = cma.CMAEvolutionStrategy(np.zeros(LinearController.n_params()), 0.1, {"verbose": -9}).popsize
+    assert pop24.popsize == pycma_default == 24
     assert dataclasses.replace(pop24, popsize=tiles.popsize) == tiles
