@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -22,11 +23,12 @@ from sb3_worldmodel.curves import plot_learning_curves, read_learning_curve
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.data.rollouts import RolloutWorkerError
 from sb3_worldmodel.dream import DreamConfig, head_metrics, write_dream_video
-from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.errors import Terminated, UserError
 from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.files import atomic_write, check_output_file, shipped_names
 from sb3_worldmodel.models.world_model import WorldModel, init_world_model
 from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
+from sb3_worldmodel.parallel.lifetime import sigterm_as_interrupt
 from sb3_worldmodel.pipeline.config import PRESETS
 from sb3_worldmodel.pipeline.report import write_report
 from sb3_worldmodel.pipeline.stages import run_pipeline
@@ -856,7 +858,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
-        args.handler(args)
+        with sigterm_as_interrupt():
+            args.handler(args)
     except UserError as exc:
         print(f"sb3-wm {args.command}: error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -864,9 +867,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         where = f"'{exc.filename}': " if exc.filename else ""
         print(f"sb3-wm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        print(f"sb3-wm {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt as exc:
+        how = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"sb3-wm {args.command}: {how}; run the same command again to resume", file=sys.stderr)
+        sys.exit(128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT))
 
 
 if __name__ == "__main__":

@@ -11,3 +11,10 @@ class CheckpointError(UserError, ValueError):
 
 class NonFiniteLossError(UserError, FloatingPointError):
     """Training met a NaN or infinite loss and stopped; the message names the epoch and batch."""
+
+
+class Terminated(KeyboardInterrupt):
+    """
+    The process received SIGTERM (``kill``, a scheduler preempting the job): it unwinds as an interrupted run, so
+    the files record "interrupted" and the same command resumes (``parallel.lifetime.sigterm_as_interrupt``).
+    """

@@ -294,6 +294,45 @@ def test_workers_die_with_a_terminated_parent(reference, tmp_path, tool):
             process.kill()
 
 
+def test_terminated_train_cmaes_unwinds_as_interrupted_without_finishing_its_generation(reference, tmp_path):
+    """
+    SIGTERM of `train cmaes --workers 2` while its pool plays a generation (a scheduler preempting the job): the run
+    unwinds as an interrupted one and ends its workers instead of waiting for the generation's episodes (32
+    candidates x 1000 steps, far more than the 10 s allowed), exits 143 with the hint to resume, and marks
+    agent.json "interrupted".
+    """
+    out = tmp_path / "agent"
+    args = ["train", "cmaes", "--wm", reference["wm"], "--out", out, "--generations", "2", "--popsize", "32"]
+    args += ["--max-steps", "1000", "--eval-episodes", "1", "--workers", "2", "--no-progress"]
+    process = subprocess.Popen(cli(*args), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+
+        def running() -> bool:
+            info = json.loads((out / "agent.json").read_text())
+            return info.get("status") == "running" and len(descendants(process.pid)) >= 4
+
+        assert wait_until(lambda: _safe(running), 120, process), process.stderr.read().decode()[-2000:]
+        wait_until(lambda: False, 1.0, process)  # the workers take their first episodes
+        workers = descendants(process.pid)
+        signalled = time.monotonic()
+        process.send_signal(signal.SIGTERM)
+        rc = process.wait(10)
+        exit_s = time.monotonic() - signalled
+        stderr = process.stderr.read().decode()
+        assert rc == 128 + signal.SIGTERM, stderr[-2000:]
+        assert stderr.strip().splitlines()[-1] == "sb3-wm train: terminated; run the same command again to resume"
+        info = json.loads((out / "agent.json").read_text())
+        assert (info["status"], info["error"]) == ("interrupted", "stopped by SIGTERM")
+        assert not (out / "es_state.pkl").exists()  # generation 1 never finished
+        gone = wait_until(lambda: not any(map(alive, workers)), 5)
+        assert gone, f"{[p for p in workers if alive(p)]} still running 5 s after their parent's SIGTERM"
+        record = {"tool": "train cmaes parent SIGTERM", "workers": len(workers), "exit_s": round(exit_s, 2)}
+        log_fault({**record, "workers_left_after_5s": 0})
+    finally:
+        if process.poll() is None:
+            process.kill()
+
+
 def _safe(condition: Callable[[], bool]) -> bool:
     try:
         return condition()

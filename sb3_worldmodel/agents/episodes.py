@@ -31,7 +31,13 @@ from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent
 from sb3_worldmodel.agents.lockstep import LockstepEpisodes, batch_slices
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, default_workers, worker_context
+from sb3_worldmodel.parallel.backend import (
+    BackendConfig,
+    available_cpus,
+    default_workers,
+    shutdown_pool,
+    worker_context,
+)
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
 
@@ -318,9 +324,10 @@ class EpisodeRunner:
             for future in futures:
                 future.cancel()
 
-    def close(self) -> None:
+    def close(self, kill_workers: bool = False) -> None:
+        """:param kill_workers: end the workers without waiting for the episodes they are playing"""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            shutdown_pool(self._pool, kill_workers)
             self._pool = None
         if self._env is not None:
             self._env.close()
@@ -329,8 +336,8 @@ class EpisodeRunner:
     def __enter__(self) -> EpisodeRunner:
         return self
 
-    def __exit__(self, *exc_info) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc_info) -> None:
+        self.close(kill_workers=exc_type is not None)
 
 
 def check_workers(workers: int | None, backend: BackendConfig | None) -> None:

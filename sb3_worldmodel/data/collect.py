@@ -47,7 +47,7 @@ from sb3_worldmodel.data.rollouts import (
 from sb3_worldmodel.envs.factory import make_car_racing
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, check_output_dir, resolve_path
-from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, worker_context
+from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, shutdown_pool, worker_context
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 
 PolicyLoader = Callable[[str], Any]
@@ -336,6 +336,7 @@ def _collect_in_pool(spec: _CollectorSpec, todo: list[tuple[int, int]], workers:
     executor = ProcessPoolExecutor(workers, mp_context=worker_context(), initializer=_worker_init, initargs=(spec,))
     pending_tasks = iter(todo)
     running: dict[Any, tuple[int, int]] = {}
+    stopped_early = True  # an error, an interrupt or a consumer that stopped reading: end the workers at once
     try:
         # Keep 2 tasks per worker in flight, so an error stops the run without many rollouts queued.
         for task in itertools.islice(pending_tasks, 2 * workers):
@@ -353,8 +354,9 @@ def _collect_in_pool(spec: _CollectorSpec, todo: list[tuple[int, int]], workers:
                 yield result
                 for task in itertools.islice(pending_tasks, 1):
                     running[executor.submit(_worker_collect, task)] = task
+        stopped_early = False
     finally:
-        executor.shutdown(wait=True, cancel_futures=True)
+        shutdown_pool(executor, kill_workers=stopped_early)
 
 
 @contextlib.contextmanager

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 from sb3_worldmodel.errors import UserError
@@ -77,3 +78,16 @@ def worker_context() -> multiprocessing.context.BaseContext:
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(list(WORKER_PRELOAD))  # no effect once the server runs: it has them then
     return context
+
+
+def shutdown_pool(executor: ProcessPoolExecutor, kill_workers: bool) -> None:
+    """
+    Shut a local worker pool down. ``kill_workers`` (the run is unwinding from an error or an interrupt): end the
+    workers now instead of waiting for the tasks they are running, which can take minutes (a CMA-ES batch of
+    full episodes). Workers write files under temporary names only, so a killed one loses nothing.
+    """
+    if kill_workers:
+        # The pool's own processes; Python 3.14's executor.terminate_workers() does the same.
+        for process in list((getattr(executor, "_processes", None) or {}).values()):
+            process.kill()
+    executor.shutdown(wait=True, cancel_futures=True)

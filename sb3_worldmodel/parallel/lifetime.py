@@ -12,17 +12,24 @@ A worker forked by a forkserver (:func:`~sb3_worldmodel.parallel.backend.worker_
 its OS parent, and the forkserver outlives a killed ``sb3-wm`` while any child of it lives; such a worker also
 watches the process that asked for it (:func:`die_with_parent_if_worker`).
 
+The main process turns its first SIGTERM into an interrupt (:func:`sigterm_as_interrupt`): a terminated run
+unwinds like one stopped with Ctrl-C, recording "interrupted" in its files and ending its worker pools at once.
+
 Files stay safe: every file is written under a temporary name and renamed when complete, so a worker killed
 mid-write leaves at most a temporary, which the next run removes or ignores.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
+
+from sb3_worldmodel.errors import Terminated
 
 WATCH_INTERVAL_S = 0.5
 """How often the watchdog thread checks the parent (the fallback where prctl is not available)."""
@@ -105,3 +112,26 @@ def _watch_pid(pid: int) -> None:
             time.sleep(WATCH_INTERVAL_S)
     except (ProcessLookupError, PermissionError):  # gone (PermissionError: its pid now belongs to another user)
         os._exit(1)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """
+    Within the block, this process's first SIGTERM raises :class:`~sb3_worldmodel.errors.Terminated` (a
+    KeyboardInterrupt) in the main thread, so the work unwinds as if interrupted with Ctrl-C; a second SIGTERM
+    ends the process at once (the default action). The previous handler is restored on leaving. No effect off the
+    main thread, where Python cannot set signal handlers.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminate(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        raise Terminated(f"stopped by {signal.Signals(signum).name}")
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
