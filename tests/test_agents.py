@@ -112,7 +112,8 @@ def _episodes(path: Path) -> list[dict]:
 def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     out = tmp_path / "ppo"
     config = {**SB3_TEST_CONFIG, "batch_size": 20}  # 8 gradient steps per update, not the paper's 32 (CI time)
-    train_agent("ppo", out, wm_path, config=config, timesteps=200, device="cpu", progress_bar=False)
+    unfused = {**config, "fused_adam": False}  # torch's default Adam, as runs trained before fused_adam existed
+    train_agent("ppo", out, wm_path, config=unfused, timesteps=200, device="cpu", progress_bar=False)
     info = json.loads((out / "agent.json").read_text())
     assert info["algo"] == "ppo" and info["obs"] == "world_model" and info["status"] == "done"
     assert info["world_model"]["sha256"] and info["env_id"] and info["versions"]["sb3_worldmodel"]
@@ -137,9 +138,22 @@ def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     action, _ = agent.predict(obs, deterministic=True)
     assert action.shape == (3,) and env.action_space.contains(action.astype(np.float32))
 
-    # Rerunning with more timesteps resumes from the last checkpoint.
+    # Resuming under other settings is refused (model.zip holds the old ones), and nothing is touched.
+    before = (out / "agent.json").read_bytes()
+    with pytest.raises(UserError, match=r"the run there has n_epochs 4, not 3; rerun with the same n_epochs"):
+        train_agent("ppo", out, wm_path, config={**unfused, "n_epochs": 3}, timesteps=320, device="cpu")
+    with pytest.raises(UserError, match=r"the run there has seed 0, not 1"):
+        train_agent("ppo", out, wm_path, config=unfused, timesteps=320, seed=1, device="cpu")
+    assert (out / "agent.json").read_bytes() == before
+
+    # Rerunning with more timesteps resumes from the last checkpoint. A run from before fused_adam existed (its
+    # agent.json lacks it), resumed under today's default (fused), records the optimizer its checkpoint has.
+    older = json.loads(before)
+    del older["config"]["fused_adam"]
+    (out / "agent.json").write_text(json.dumps(older))
     train_agent("ppo", out, wm_path, config=config, timesteps=320, device="cpu", progress_bar=False)
-    assert json.loads((out / "agent.json").read_text())["progress"]["timesteps"] == 320
+    info = json.loads((out / "agent.json").read_text())
+    assert info["progress"]["timesteps"] == 320 and info["config"]["fused_adam"] is False
     assert len(_episodes(out / "episodes.csv")) == len(episodes) + 2
 
     result = evaluate_agent(out, episodes=2, workers=0, max_episode_steps=50)

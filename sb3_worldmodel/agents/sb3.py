@@ -6,7 +6,9 @@ the paper's networks, and the callbacks (per-episode CSV, model selection on fix
 from __future__ import annotations
 
 import csv
+import json
 import math
+import operator
 import os
 import shutil
 from functools import partial
@@ -193,6 +195,8 @@ def train_sb3(
     model_path = out_dir / MODEL_FILES[algo]["last"]
     progress = (previous or {}).get("progress", {})
     done_steps = int(progress.get("timesteps", 0)) if previous and model_path.is_file() else 0
+    if done_steps:
+        _check_same_settings(out_dir, previous, config, seed)
     if previous and previous.get("status") == "done" and done_steps >= config.timesteps:
         print(f"{out_dir}: already trained for {done_steps} timesteps; nothing to do")
         return out_dir
@@ -231,6 +235,9 @@ def train_sb3(
                 _load_checkpoint_file(replay, model.load_replay_buffer, "resume with an empty replay buffer")
             if entry.resumed is not None:
                 entry.resumed(model, config)
+            if "fused_adam" not in previous.get("config", {}):  # a run from before the setting: record what it has
+                info["config"]["fused_adam"] = all(o.defaults.get("fused", False) for o in _optimizers(model))
+                write_json(out_dir / AGENT_FILE, info)
         else:
             model = build_model(algo, config, env, pixels, seed, torch_device, str(out_dir / "tb"))
         callbacks = [
@@ -260,6 +267,36 @@ def train_sb3(
         info["env_frames"] = eval_frames + int(env.get_attr("real_frames")[0])
     write_json(out_dir / AGENT_FILE, info)
     return out_dir
+
+
+RESUME_MAY_CHANGE = frozenset({"timesteps", "eval_every"})
+"""Settings a rerun may change and still resume its run: train for longer, check more or less often."""
+
+
+def _check_same_settings(out_dir: Path, previous: dict[str, Any], config: SB3AgentConfig, seed: int) -> None:
+    """
+    Refuse to resume a run under other settings (besides :data:`RESUME_MAY_CHANGE`): SB3 restores the
+    hyperparameters and networks from model.zip, so agent.json would name settings the run never had. A setting
+    newer than the run (absent from its agent.json) is not compared.
+    """
+    then = previous.get("config") or {}
+    now = json.loads(json.dumps(config.to_dict()))  # as agent.json holds them: lists, not tuples
+    changed = [(key, then[key], value) for key, value in now.items() if key in then and then[key] != value]
+    changed = [item for item in changed if item[0] not in RESUME_MAY_CHANGE]
+    if previous.get("seed", seed) != seed:
+        changed.insert(0, ("seed", previous["seed"], seed))
+    if changed:
+        key, old, new = changed[0]
+        raise UserError(
+            f"--out '{out_dir}': the run there has {key} {old}, not {new}; "
+            f"rerun with the same {key} to resume it, or choose another --out"
+        )
+
+
+def _optimizers(model: Any) -> list[torch.optim.Optimizer]:
+    """The networks' optimizers (PPO: the policy's; the off-policy algorithms: the actor's and the critic's)."""
+    names = model._get_torch_save_params()[0]  # what SB3 itself saves: "policy", "policy.optimizer", ...
+    return [operator.attrgetter(name)(model) for name in names if name.endswith(".optimizer")]
 
 
 def _csv_appender(path: Path, header: list[str]) -> tuple[Any, Any]:
