@@ -281,8 +281,11 @@ def _check_same_settings(out_dir: Path, previous: dict[str, Any], config: SB3Age
     """
     then = previous.get("config") or {}
     now = json.loads(json.dumps(config.to_dict()))  # as agent.json holds them: lists, not tuples
-    changed = [(key, then[key], value) for key, value in now.items() if key in then and then[key] != value]
-    changed = [item for item in changed if item[0] not in RESUME_MAY_CHANGE]
+    changed = [
+        (key, then[key], value)
+        for key, value in now.items()
+        if key in then and then[key] != value and key not in RESUME_MAY_CHANGE
+    ]
     if previous.get("seed", seed) != seed:
         changed.insert(0, ("seed", previous["seed"], seed))
     if changed:
