@@ -325,6 +325,31 @@ def test_ppo_with_action_repeat_trains_counts_frames_and_evaluates_with_it(wm_pa
     assert load_agent(out).make_env().__class__.__name__ == "ActionRepeat"
 
 
+def test_ppo_target_kl_cuts_an_updates_epochs(wm_path, tmp_path):
+    from stable_baselines3 import PPO
+
+    config = {**SB3_TEST_CONFIG, "n_steps": 20, "batch_size": 10, "n_epochs": 3, "learning_rate": 1e-3}
+    epochs_run = {}
+    for target_kl in (None, 1e-12):
+        out = tmp_path / str(target_kl)
+        train_agent(
+            "ppo",
+            out,
+            wm_path,
+            config={**config, "target_kl": target_kl},
+            timesteps=80,
+            device="cpu",
+            progress_bar=False,
+        )
+        model = PPO.load(out / "model.zip")
+        assert model.target_kl == target_kl
+        epochs_run[target_kl] = model._n_updates  # SB3 counts the epochs each update actually ran
+    # 2 updates of 40 steps: all 3 epochs each, or one, since after its first gradient step any KL passes 1.5e-12
+    assert epochs_run == {None: 6, 1e-12: 2}
+    with pytest.raises(UserError, match="target_kl"):
+        PPOConfig(target_kl=0.0)
+
+
 @pytest.mark.parametrize(("algo", "pixels"), [("ppo", False), ("ddpg", False), ("sac", False), ("ppo", True)])
 def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_path, monkeypatch):
     import cloudpickle

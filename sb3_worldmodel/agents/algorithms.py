@@ -59,6 +59,9 @@ class PPOConfig(SB3AgentConfig):
     """Generalised state-dependent exploration (gSDE) instead of independent Gaussian noise."""
     sde_sample_freq: int = -1
     """With gSDE: resample the exploration matrix every this many steps (-1: once per rollout)."""
+    target_kl: Positive[float] | None = None
+    """Stop an update's epochs at the first minibatch whose approximate KL divergence from the rollout's policy
+    passes 1.5 x this (SB3's target_kl; None: always all n_epochs)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -182,6 +185,7 @@ def ppo_kwargs(config: PPOConfig, env: Any, pixels: bool) -> dict[str, Any]:
         "max_grad_norm": config.max_grad_norm,
         "use_sde": config.use_sde,
         "sde_sample_freq": config.sde_sample_freq,
+        "target_kl": config.target_kl,
         "policy_kwargs": policy_kwargs,
     }
 
