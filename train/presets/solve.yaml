@@ -1,10 +1,11 @@
 # solve: aimed at CarRacing's "solved" line (900 over 100 episodes) within 2 million env frames (collection,
 # CMA-ES training episodes and model selection; the final evaluations excluded). Experiments 2 and 3: a small
 # WM1 from short random rollouts, its CMA-ES controller, then WM2 trained mostly on that controller's
-# full-length rollouts and a second CMA-ES controller on it, each candidate scored on 2 tracks with training
-# episodes that end after 100 steps without a new tile. The env-frame budget, not the time, sets its size:
-# about 1.7 million frames (docs/results.md has the measured frames and wall time). More cores shorten it up
-# to 8 CMA-ES workers (32 episodes a generation in batches of 4); `--backend ray` spreads them over a cluster.
+# full-length rollouts and a second CMA-ES controller on it with `cmaes_pop24`'s settings: 24 candidates a
+# generation, each scored on 2 tracks with training episodes that end after 100 steps without a new tile and a
+# charge for each tile left behind. The env-frame budget, not the time, sets its size: about 1.7 million frames
+# (docs/results.md has the measured frames and wall time). More cores shorten it up to 12 CMA-ES workers
+# (48 episodes a generation in batches of 4); `--backend ray` spreads them over a cluster.
 experiments: [2, 3]
 wm1_rollouts: 60
 rollout_max_steps: 300        # random rollouts: the second half of a long one is mostly grass
@@ -18,6 +19,6 @@ agents:
   cmaes: {generations: 25, popsize: 16, trials: 1, max_episode_steps: 500, eval_every: 5, eval_episodes: 4,
           batch_episodes: 4}
 wm2_agents:
-  cmaes: {generations: 60, popsize: 16, trials: 2, max_episode_steps: null, no_progress_patience: 100,
-          eval_every: 10, eval_episodes: 10, batch_episodes: 4}
+  cmaes: {generations: 40, popsize: 24, trials: 2, max_episode_steps: null, no_progress_patience: 100,
+          skipped_tile_penalty: 30.0, eval_every: 10, eval_episodes: 10, batch_episodes: 4}
 eval_episodes: 100
