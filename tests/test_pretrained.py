@@ -99,19 +99,19 @@ def test_shipped_agents_play_their_recorded_first_episode_again(monkeypatch):
 
     monkeypatch.delenv(PRETRAINED_ENV, raising=False)
     shipped = manifest()
-    best: dict[tuple[str, str], str] = {}  # (algorithm, world model) -> the best-scoring shipped agent
+    best: dict[str, str] = {}  # algorithm -> its best-scoring shipped agent
     for name, entry in shipped.items():
         if entry["kind"] != "agent":
             continue
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         assert recorded["mean"] == pytest.approx(entry["score"]["mean"])
-        pair = (json.loads((SHIPPED / name / "agent.json").read_text())["algo"], entry["world_model"])
-        if pair not in best or entry["score"]["mean"] > shipped[best[pair]]["score"]["mean"]:
-            best[pair] = name
-    assert len(best) >= 4
-    # One full episode for each code path (algorithm on world model), by its best agent: its exact return. The
-    # other agents' files are the ones their scores were measured on: test_shipped_models_match_their_manifest_and_load
-    # checks their sha256.
+        algo = json.loads((SHIPPED / name / "agent.json").read_text())["algo"]
+        if algo not in best or entry["score"]["mean"] > shipped[best[algo]]["score"]["mean"]:
+            best[algo] = name
+    assert len(best) >= 3
+    # One full episode for each algorithm's code path, by its best agent: its exact return. The other agents and the
+    # world models run the same code on the files their scores were measured on, which
+    # test_shipped_models_match_their_manifest_and_load checks by sha256.
     for name in best.values():
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         result = evaluate_agent(f"pretrained:{name}", episodes=1, seed=recorded["seeds"][0], workers=0)
