@@ -25,13 +25,14 @@ class LearningCurve:
     label: str
     """The folder's name and algorithm."""
     unit: str
-    """What ``steps`` count: "env steps" (SB3 agents) or "generations" (CMA-ES)."""
+    """What ``steps`` count: "env steps" (training env steps: SB3's timesteps, CMA-ES's training episodes' frames),
+    or "generations" (a CMA-ES run begun before its CSVs counted env steps)."""
     steps: np.ndarray
     """Where each model-selection check ran."""
     selection_mean: np.ndarray
     """Mean return of each check (deterministic, on the selection seeds)."""
     train_steps: np.ndarray
-    """Where each training episode ended (SB3: env steps; CMA-ES: generation)."""
+    """Where each training episode (SB3) or generation (CMA-ES) ended."""
     train_returns: np.ndarray
     """Training episode returns (SB3; exploration on, shaping applied) or each generation's mean (CMA-ES)."""
 
@@ -52,6 +53,15 @@ def _columns(path: Path, *names: str) -> list[np.ndarray]:
         raise UserError(f"'{path}': not a CSV with columns {', '.join(names)} ({exc})") from None
 
 
+def _has_column(path: Path, name: str) -> bool:
+    """Whether every row of the CSV at ``path`` has a value for ``name`` (runs begun by older versions lack some)."""
+    if not path.is_file():
+        return False
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    return bool(rows) and all(row.get(name) not in (None, "") for row in rows)
+
+
 def read_learning_curve(agent_dir: str | os.PathLike) -> LearningCurve:
     """
     The curve of one agent folder: ``selection.csv`` and ``episodes.csv`` (SB3) or ``generations.csv`` (CMA-ES).
@@ -62,9 +72,12 @@ def read_learning_curve(agent_dir: str | os.PathLike) -> LearningCurve:
     info = read_agent_info(folder)
     label = f"{folder.name} ({TITLES[info['algo']]})"
     if info["algo"] == "cmaes":
-        steps, mean = _columns(folder / "selection.csv", "generation", "mean")
-        train_steps, train_returns = _columns(folder / "generations.csv", "generation", "mean")
-        return LearningCurve(label, "generations", steps, mean, train_steps, train_returns)
+        selection, generations = folder / "selection.csv", folder / "generations.csv"
+        counted = all(_has_column(path, "env_steps") for path in (selection, generations))
+        unit, x = ("env steps", "env_steps") if counted else ("generations", "generation")
+        steps, mean = _columns(selection, x, "mean")
+        train_steps, train_returns = _columns(generations, x, "mean")
+        return LearningCurve(label, unit, steps, mean, train_steps, train_returns)
     steps, mean = _columns(folder / "selection.csv", "timesteps", "mean")
     train_steps, train_returns = _columns(folder / "episodes.csv", "timesteps", "return")
     return LearningCurve(label, "env steps", steps, mean, train_steps, train_returns)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from sb3_worldmodel.agents import (
     squash_actions,
     train_agent,
 )
+from sb3_worldmodel.curves import read_learning_curve
 from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
@@ -96,10 +98,11 @@ def test_cmaes_parallel_run_equals_resumed_serial_run(wm_path, tmp_path):
     np.random.seed(12345)  # the ES must not depend on numpy's global generator
     train_agent("cmaes", resumed, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=0, progress_bar=False)
 
-    keys = ("generation", "best", "mean", "worst", "sigma")
+    keys = ("generation", "best", "mean", "worst", "sigma", "env_steps")
     rows_whole, rows_resumed = _read_csv(whole / "generations.csv"), _read_csv(resumed / "generations.csv")
     assert [[r[k] for k in keys] for r in rows_whole] == [[r[k] for k in keys] for r in rows_resumed]
     assert len(rows_whole) == 2 and float(rows_whole[0]["best"]) != float(rows_whole[0]["worst"])
+    assert [r["env_steps"] for r in rows_whole] == ["200", "400"]  # the candidates' steps so far, selection apart
     assert _read_csv(whole / "selection.csv") == _read_csv(resumed / "selection.csv")
     for name in ("controller.npz", "best_model.npz", "best_candidate.npz"):
         np.testing.assert_array_equal(
@@ -118,6 +121,29 @@ def test_cmaes_parallel_run_equals_resumed_serial_run(wm_path, tmp_path):
     assert len(_read_csv(whole / "generations.csv")) == 2
     result = evaluate_agent(whole, episodes=2, workers=0, max_episode_steps=50)
     assert len(result.returns) == 2 and result.seeds == [1_000_000, 1_000_001]
+
+
+def test_a_run_begun_before_env_steps_were_counted_resumes_in_its_own_columns(wm_path, tmp_path):
+    """Its CSVs keep their header (no env_steps column) and its curve stays in generations."""
+    out = tmp_path / "old"
+    train_agent("cmaes", out, wm_path, config=CMAES_TEST_CONFIG, generations=1, workers=0, progress_bar=False)
+    for name in ("generations.csv", "selection.csv"):
+        rows = _read_csv(out / name)
+        with open(out / name, "w", newline="") as file:
+            writer = csv.DictWriter(file, [k for k in rows[0] if k != "env_steps"], extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+    state = pickle.loads((out / "es_state.pkl").read_bytes())
+    del state["env_steps"]
+    (out / "es_state.pkl").write_bytes(pickle.dumps(state))
+
+    train_agent("cmaes", out, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=0, progress_bar=False)
+    for name in ("generations.csv", "selection.csv"):
+        with open(out / name, newline="") as file:
+            lines = list(csv.reader(file))
+        assert "env_steps" not in lines[0] and len(lines) == 3 and {len(line) for line in lines} == {len(lines[0])}
+    assert read_learning_curve(out).unit == "generations"
+    assert json.loads((out / "agent.json").read_text())["env_frames"] == 2 * 4 * 50 + 2 * 2 * 50
 
 
 def test_a_run_killed_after_its_last_generation_is_marked_done_on_rerun(wm_path, tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 
@@ -35,7 +36,12 @@ def test_curves_read_the_selection_checks_and_find_the_first_reaching(agents):
     first = int(curve.steps[list(curve.selection_mean).index(best)])
     assert curve.first_reaching(best) == first and curve.first_reaching(best + 1) is None
     cmaes = read_learning_curve(agents / "cmaes")
-    assert cmaes.unit == "generations" and list(cmaes.steps) == [1, 2] and list(cmaes.train_steps) == [1, 2]
+    with open(agents / "cmaes" / "generations.csv", newline="") as file:
+        generations = list(csv.DictReader(file))
+    assert cmaes.unit == "env steps" and list(cmaes.train_steps) == [int(row["env_steps"]) for row in generations]
+    assert list(cmaes.steps) == list(cmaes.train_steps) and 4 <= cmaes.steps[0] < cmaes.steps[1] <= 2 * 4 * 20
+    frames = json.loads((agents / "cmaes" / "agent.json").read_text())["env_frames"]
+    assert 2 <= frames - cmaes.steps[1] <= 2 * 20  # what is left: the two selection episodes
 
 
 def test_plot_and_cli_summary(agents, tmp_path, capsys):
@@ -47,7 +53,7 @@ def test_plot_and_cli_summary(agents, tmp_path, capsys):
     )
     out = capsys.readouterr().out
     assert "ppo (PPO): best selection mean" in out and ">= -1000: first at 40 env steps" in out
-    assert "cmaes (CMA-ES)" in out and "first at 1 generations" in out
+    assert "cmaes (CMA-ES)" in out and f"first at {int(curves[1].steps[0]):,} env steps" in out
     with pytest.raises(SystemExit) as exit_info:
         main(["curves", str(tmp_path)])
     assert exit_info.value.code == 2

@@ -91,7 +91,14 @@ def _batches(episodes: int, config: CMAESConfig) -> int:
 
 
 def _append_csv(path: Path, header: list[str], row: list[Any]) -> None:
+    """Append ``row`` under ``header``; to a file begun by an older version, only the columns its header has."""
     new = not path.is_file() or path.stat().st_size == 0
+    if not new:
+        with open(path, newline="") as file:
+            existing = next(csv.reader(file), header)
+        if existing != header:
+            values = dict(zip(header, row, strict=True))
+            header, row = existing, [values.get(name) for name in existing]
     with open(path, "a", newline="") as file:
         writer = csv.writer(file)
         if new:
@@ -173,6 +180,7 @@ def train_cmaes(
             "best_generation": None,
             "best_candidate_return": -math.inf,
             "env_frames": 0,
+            "env_steps": 0,
             "seed": seed,
             "popsize": config.popsize,
             "trials": config.trials,
@@ -242,12 +250,15 @@ def train_cmaes(
                 seeds = generation_seeds(seed, generation, config.trials)
                 if dreams is None:
                     returns, lengths = runner.run(seeds, params=solutions)
-                    state["env_frames"] = state.get("env_frames", 0) + int(lengths.sum())
+                    frames = int(lengths.sum())
                 else:
                     real_before = dreams.real_frames
                     returns, lengths = dreams.run(seeds, params=solutions)
                     state["dream_steps"] += int(lengths.sum())
-                    state["env_frames"] += dreams.real_frames - real_before
+                    frames = dreams.real_frames - real_before
+                state["env_frames"] = state.get("env_frames", 0) + frames
+                if state.get("env_steps") is not None:  # None: resumed from a state written before it was counted
+                    state["env_steps"] += frames
                 fitness = returns.mean(axis=1)
                 es.tell(solutions, (-fitness).tolist())  # cma minimises
                 done = generation + 1
@@ -260,10 +271,11 @@ def train_cmaes(
                 mean_controller = LinearController.from_params(np.asarray(es.mean), obs_size, action_dim, config.squash)
                 mean_controller.save(out / files["last"])
                 row = [done, float(fitness.max()), float(fitness.mean()), float(fitness.min()), float(es.sigma)]
+                env_steps = state.get("env_steps")
                 _append_csv(
                     out / "generations.csv",
-                    ["generation", "best", "mean", "worst", "sigma", "seconds"],
-                    [*row, round(time.perf_counter() - began, 3)],
+                    ["generation", "best", "mean", "worst", "sigma", "seconds", "env_steps"],
+                    [*row, round(time.perf_counter() - began, 3), env_steps],
                 )
                 for tag, value in zip(("best_return", "mean_return", "worst_return", "sigma"), row[1:], strict=True):
                     tb.add_scalar(f"cmaes/{tag}", value, done)
@@ -276,7 +288,7 @@ def train_cmaes(
                         mean_controller.save(out / files["best"])
                     _append_csv(
                         out / "selection.csv",
-                        ["generation", "mean", "std", "min", "max", "best"],
+                        ["generation", "mean", "std", "min", "max", "best", "env_steps"],
                         [
                             done,
                             float(scores.mean()),
@@ -284,6 +296,7 @@ def train_cmaes(
                             float(scores.min()),
                             float(scores.max()),
                             state["best_score"],
+                            env_steps,
                         ],
                     )
                     tb.add_scalar("eval/mean_return", float(scores.mean()), done)
@@ -333,6 +346,7 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
     state.setdefault("no_progress_patience", None)
     state.setdefault("batch_episodes", 1)  # written before episodes were batched
     state.setdefault("skipped_tile_penalty", 0.0)
+    state.setdefault("env_steps", None)  # written before training-episode frames were counted apart: unknown
     fixed: Sequence[tuple[str, Any]] = (
         ("seed", seed),
         ("popsize", config.popsize),
