@@ -42,24 +42,19 @@ class LearningCurve:
         return int(self.steps[reached[0]]) if reached.size else None
 
 
-def _columns(path: Path, *names: str) -> list[np.ndarray]:
+def _rows(path: Path) -> list[dict[str, str]]:
     if not path.is_file():
-        return [np.zeros(0) for _ in names]
+        return []
     with open(path, newline="") as file:
-        rows = list(csv.DictReader(file))
+        return list(csv.DictReader(file))
+
+
+def _columns(path: Path, rows: list[dict[str, str]], *names: str) -> list[np.ndarray]:
+    """The ``names`` columns of ``rows`` (read from ``path``) as float arrays."""
     try:
         return [np.array([float(row[name]) for row in rows]) for name in names]
     except (KeyError, TypeError, ValueError) as exc:
         raise UserError(f"'{path}': not a CSV with columns {', '.join(names)} ({exc})") from None
-
-
-def _has_column(path: Path, name: str) -> bool:
-    """Whether every row of the CSV at ``path`` has a value for ``name`` (runs begun by older versions lack some)."""
-    if not path.is_file():
-        return False
-    with open(path, newline="") as file:
-        rows = list(csv.DictReader(file))
-    return bool(rows) and all(row.get(name) not in (None, "") for row in rows)
 
 
 def read_learning_curve(agent_dir: str | os.PathLike) -> LearningCurve:
@@ -73,13 +68,16 @@ def read_learning_curve(agent_dir: str | os.PathLike) -> LearningCurve:
     label = f"{folder.name} ({TITLES[info['algo']]})"
     if info["algo"] == "cmaes":
         selection, generations = folder / "selection.csv", folder / "generations.csv"
-        counted = all(_has_column(path, "env_steps") for path in (selection, generations))
+        checks, gens = _rows(selection), _rows(generations)
+        # a run begun before env steps were counted lacks them in some rows (or the column): drawn per generation
+        counted = bool(checks and gens) and all(row.get("env_steps") for row in (*checks, *gens))
         unit, x = ("env steps", "env_steps") if counted else ("generations", "generation")
-        steps, mean = _columns(selection, x, "mean")
-        train_steps, train_returns = _columns(generations, x, "mean")
+        steps, mean = _columns(selection, checks, x, "mean")
+        train_steps, train_returns = _columns(generations, gens, x, "mean")
         return LearningCurve(label, unit, steps, mean, train_steps, train_returns)
-    steps, mean = _columns(folder / "selection.csv", "timesteps", "mean")
-    train_steps, train_returns = _columns(folder / "episodes.csv", "timesteps", "return")
+    selection, episodes = folder / "selection.csv", folder / "episodes.csv"
+    steps, mean = _columns(selection, _rows(selection), "timesteps", "mean")
+    train_steps, train_returns = _columns(episodes, _rows(episodes), "timesteps", "return")
     return LearningCurve(label, "env steps", steps, mean, train_steps, train_returns)
 
 

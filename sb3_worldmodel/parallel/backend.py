@@ -13,7 +13,7 @@ BACKENDS = ("process", "ray")
 WORKER_PRELOAD = ("sb3_worldmodel.agents.episodes", "sb3_worldmodel.data.collect", "stable_baselines3", "torch._dynamo")
 """Modules the forkserver imports once, so that each worker forked from it starts without importing them. torch's
 optimizers import ``torch._dynamo`` when the first one is built (every SB3 model, even one loaded only to act):
-about 4 s per worker otherwise."""
+2 to 4 s per worker otherwise (docs/performance.md)."""
 DEFAULT_TASK_TIMEOUT = 600.0  # seconds; a full 1000-step episode or rollout takes a few seconds on one core
 
 
