@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from sb3_worldmodel.agents.algorithms import PPOConfig
+from sb3_worldmodel.agents.registry import load_config
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.pipeline import PipelineConfig, load_pipeline_config, read_experiments
 from sb3_worldmodel.pipeline.report import COLUMNS, PAPER_TABLE, agent_folder
@@ -155,6 +157,30 @@ def test_bad_pipeline_settings_are_named(tmp_path):
     bad.write_text("mdrnn: {seed: 3}\n")
     with pytest.raises(UserError, match="mdrnn: unknown or pipeline-set setting.*seed"):
         load_pipeline_config("smoke", bad)
+
+
+def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_config(tmp_path):
+    override = tmp_path / "override.yaml"
+    override.write_text(
+        "agents: {ppo: {config: ppo_tuned, timesteps: 1000}}\n"
+        "baseline_agents: {ppo: {config: ppo, n_envs: 2}}\n"
+        "wm2_agents: {ppo: {batch_size: 64}}\n"
+    )
+    config = load_pipeline_config("smoke", override)
+    tuned = load_config("ppo", "ppo_tuned")
+    wm1, wm2, baseline = (load_config("ppo", config.agent_settings("ppo", c)) for c in ("wm1", "wm2", "baseline"))
+    assert (wm1.timesteps, wm1.n_steps, wm1.use_sde, wm1.batch_size) == (1000, tuned.n_steps, True, tuned.batch_size)
+    assert (wm2.timesteps, wm2.n_steps, wm2.batch_size) == (1000, tuned.n_steps, 64)  # over agents, on WM2 only
+    assert (baseline.timesteps, baseline.n_envs, baseline.use_sde) == (PPOConfig().timesteps, 2, False)
+    override.write_text("agents: {ppo: {config: no_such_config}}\n")
+    with pytest.raises(UserError, match="config 'no_such_config'.*shipped: .*ppo_tuned"):
+        load_pipeline_config("smoke", override)
+    override.write_text("baseline_agents: {ppo: {config: sac_tuned}}\n")
+    with pytest.raises(UserError, match="baseline_agents: ppo: config: is not a config for 'ppo'"):
+        load_pipeline_config("smoke", override)
+    override.write_text("wm2_agents: {ppo: {config: 3}}\n")
+    with pytest.raises(UserError, match="wm2_agents: ppo: config: must be the name"):
+        load_pipeline_config("smoke", override)
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")

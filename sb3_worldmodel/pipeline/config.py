@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sb3_worldmodel.agents.registry import ALGOS, load_config
+from sb3_worldmodel.agents.registry import ALGOS, load_config, packaged_config
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml
 from sb3_worldmodel.parallel.backend import BackendConfig
@@ -35,6 +35,9 @@ def train_file(*parts: str) -> Iterator[Path]:
 
 
 PRESETS = ("smoke", "quick", "cpu", "solve", "full")
+
+AGENT_SECTIONS = {"agents": None, "baseline_agents": "baseline", "wm2_agents": "wm2"}
+"""The sections of agent settings and the Table I column each one applies to (None: every column)."""
 
 
 _SET_BY_PIPELINE = {"data", "out", "vae", "seed", "progress", "device"}
@@ -74,7 +77,11 @@ class PipelineConfig:
     """Overrides of MDRNN training (epochs, seq_len, batch_size, ...)."""
     agents: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per algorithm (cmaes, ppo, ddpg), overrides of the paper's settings (the defaults of the config classes in
-    sb3_worldmodel.agents, which train/agents/ALGO.yaml document)."""
+    sb3_worldmodel.agents, which train/agents/ALGO.yaml document). A ``config`` key names a shipped config
+    (``ppo_tuned``) or a YAML file that the section's other keys override."""
+    baseline_agents: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per algorithm, overrides for Table I's baseline column only (CMA-ES on the untrained world model, PPO and
+    DDPG on pixels), over ``agents``."""
     wm2_agents: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per algorithm, overrides for the agents trained on WM2 only, over ``agents`` (the WM1 controller that
     collects WM2's data keeps ``agents``)."""
@@ -102,13 +109,17 @@ class PipelineConfig:
         bad = sorted(set(config.experiments) - set(range(1, 7)))
         if bad:
             raise UserError(f"{where}: experiments must be among 1-6, got {bad}")
-        for section, agents in (("agents", config.agents), ("wm2_agents", config.wm2_agents)):
+        for section, column in AGENT_SECTIONS.items():
+            agents = getattr(config, section)
             unknown_algos = sorted(set(agents) - set(ALGOS))
             if unknown_algos:
                 raise UserError(f"{where}: {section}: unknown algorithm(s) {', '.join(unknown_algos)}")
-        for algo in set(config.agents) | set(config.wm2_agents):
-            load_config(algo, config.agent_settings(algo, "wm1"), where=f"{where}: agents: {algo}")
-            load_config(algo, config.agent_settings(algo, "wm2"), where=f"{where}: wm2_agents: {algo}")
+            for algo in agents:
+                try:
+                    settings = config.agent_settings(algo, column or "wm1")
+                except UserError as exc:
+                    raise UserError(f"{where}: {exc}") from None
+                load_config(algo, settings, where=f"{where}: {section}: {algo}")
         for section, settings, config_class in (
             ("vae", config.vae, VAETrainConfig),
             ("mdrnn", config.mdrnn, MDRNNTrainConfig),
@@ -125,10 +136,23 @@ class PipelineConfig:
         return config
 
     def agent_settings(self, algo: str, column: str) -> dict[str, Any]:
-        """The overrides of ``algo``'s settings for one Table I column (``wm2_agents`` over ``agents`` on WM2)."""
-        settings = dict(self.agents.get(algo, {}))
-        if column == "wm2":
-            settings.update(self.wm2_agents.get(algo, {}))
+        """
+        The overrides of ``algo``'s settings for one Table I column (baseline, wm1, wm2): ``agents``, then the
+        column's own section. A section with a ``config`` key starts from that config, not from those before it.
+        """
+        settings: dict[str, Any] = {}
+        for section, section_column in AGENT_SECTIONS.items():
+            if section_column not in (None, column):
+                continue
+            overrides = dict(getattr(self, section).get(algo, {}))
+            if "config" in overrides:
+                where = f"{section}: {algo}: config"
+                if not isinstance(overrides["config"], str):
+                    raise UserError(f"{where}: must be the name of a shipped config or a YAML file")
+                settings = read_yaml(packaged_config(overrides.pop("config")))
+                if settings.pop("algo", algo) != algo:
+                    raise UserError(f"{where}: is not a config for {algo!r}")
+            settings.update(overrides)
         return settings
 
     def to_dict(self) -> dict[str, Any]:
