@@ -3,8 +3,8 @@
 # WM1 from short random rollouts, its CMA-ES controller, then WM2 trained mostly on that controller's
 # full-length rollouts and a second CMA-ES controller on it with `cmaes_pop24`'s settings: 24 candidates a
 # generation, each scored on 2 tracks with training episodes that end after 100 steps without a new tile and a
-# charge for each tile left behind. The env-frame budget, not the time, sets its size: about 1.7 million frames
-# (docs/results.md has the measured frames and wall time). More cores shorten it up to 12 CMA-ES workers
+# charge for each tile left behind. The env-frame budget, not the time, sets its size: 1.59 million frames in
+# its run (docs/results.md has the measured frames and wall time). More cores shorten it up to 12 CMA-ES workers
 # (48 episodes a generation in batches of 4); `--backend ray` spreads them over a cluster.
 experiments: [2, 3]
 wm1_rollouts: 60
