@@ -768,8 +768,8 @@ def _register_pipeline(subparsers) -> None:
         "--preset",
         choices=PRESETS,
         default=_default(run_pipeline, "preset"),
-        help="sizes: smoke (tests, ~3 min), quick (~15 min), cpu (~90 min on 2 cores), solve (~105 min on 2 "
-        "cores: CMA-ES aimed at 900 within 2M env frames), full (the paper's scale)",
+        help="sizes: smoke (tests, ~3 min), quick (~15 min), cpu (~90 min on 2 cores), solve (1.7 to 3.5 h on 2 "
+        "cores in its two measured runs: CMA-ES aimed at 900 within 2M env frames), full (the paper's scale)",
     )
     parser.add_argument("--config", help="YAML file whose settings override the preset's (see train/presets/)")
     parser.add_argument("--out", help="run folder (default: runs/PRESET)")
