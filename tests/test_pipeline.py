@@ -173,13 +173,16 @@ def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_confi
     assert (wm2.timesteps, wm2.n_steps, wm2.batch_size) == (1000, tuned.n_steps, 64)  # over agents, on WM2 only
     assert (baseline.timesteps, baseline.n_envs, baseline.use_sde) == (PPOConfig().timesteps, 2, False)
     override.write_text("agents: {ppo: {config: no_such_config}}\n")
-    with pytest.raises(UserError, match="config 'no_such_config'.*shipped: .*ppo_tuned"):
+    with pytest.raises(UserError, match="agents: ppo: config 'no_such_config'.*shipped: .*ppo_tuned"):
         load_pipeline_config("smoke", override)
     override.write_text("baseline_agents: {ppo: {config: sac_tuned}}\n")
-    with pytest.raises(UserError, match="baseline_agents: ppo: config: is not a config for 'ppo'"):
+    with pytest.raises(UserError, match="baseline_agents: ppo: config 'sac_tuned': is a config for 'sac', not 'ppo'"):
         load_pipeline_config("smoke", override)
     override.write_text("wm2_agents: {ppo: {config: 3}}\n")
     with pytest.raises(UserError, match="wm2_agents: ppo: config: must be the name"):
+        load_pipeline_config("smoke", override)
+    override.write_text("agents: {ppo: 3}\n")
+    with pytest.raises(UserError, match="agents: ppo: must be a mapping of settings, got 3"):
         load_pipeline_config("smoke", override)
 
 

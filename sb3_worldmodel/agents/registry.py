@@ -85,14 +85,27 @@ def load_config(
     if isinstance(config, AgentConfig) and not isinstance(config, cls):
         raise UserError(f"{where}: got a {type(config).__name__}, expected a {cls.__name__}")
     if isinstance(config, (str, os.PathLike)):
-        path = packaged_config(config)
-        config, where = read_yaml(path), f"config '{config}'"
-    if isinstance(config, dict):
-        config = dict(config)
-        file_algo = config.pop("algo", algo)
-        if file_algo != algo:
-            raise UserError(f"{where}: is a config for {file_algo!r}, not {algo!r}")
+        config, where = config_file_settings(algo, config), f"config '{config}'"
+    elif isinstance(config, dict):
+        config = _without_algo(algo, config, where)
     return load_settings(cls, config, where, algo, **overrides)
+
+
+def config_file_settings(algo: str, config: str | os.PathLike) -> dict[str, Any]:
+    """
+    The settings of a config file (or of the shipped config of that name) for ``algo``, its ``algo`` key removed.
+
+    :raises UserError: no such file or shipped config, invalid YAML, or a config for another algorithm
+    """
+    return _without_algo(algo, read_yaml(packaged_config(config)), f"config '{config}'")
+
+
+def _without_algo(algo: str, settings: dict[str, Any], where: str) -> dict[str, Any]:
+    settings = dict(settings)
+    file_algo = settings.pop("algo", algo)
+    if file_algo != algo:
+        raise UserError(f"{where}: is a config for {file_algo!r}, not {algo!r}")
+    return settings
 
 
 def acting_objects(algo: str, config: AgentConfig, observation_space: Any, action_space: Any, pixels: bool) -> dict:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sb3_worldmodel.agents.registry import ALGOS, load_config, packaged_config
+from sb3_worldmodel.agents.registry import ALGOS, config_file_settings, load_config
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml
 from sb3_worldmodel.parallel.backend import BackendConfig
@@ -144,14 +144,18 @@ class PipelineConfig:
         for section, section_column in AGENT_SECTIONS.items():
             if section_column not in (None, column):
                 continue
-            overrides = dict(getattr(self, section).get(algo, {}))
+            overrides = getattr(self, section).get(algo, {})
+            if not isinstance(overrides, dict):
+                raise UserError(f"{section}: {algo}: must be a mapping of settings, got {overrides!r}")
+            overrides = dict(overrides)
             if "config" in overrides:
-                where = f"{section}: {algo}: config"
-                if not isinstance(overrides["config"], str):
-                    raise UserError(f"{where}: must be the name of a shipped config or a YAML file")
-                settings = read_yaml(packaged_config(overrides.pop("config")))
-                if settings.pop("algo", algo) != algo:
-                    raise UserError(f"{where}: is not a config for {algo!r}")
+                name = overrides.pop("config")
+                if not isinstance(name, str):
+                    raise UserError(f"{section}: {algo}: config: must be the name of a shipped config or a YAML file")
+                try:
+                    settings = config_file_settings(algo, name)
+                except UserError as exc:
+                    raise UserError(f"{section}: {algo}: {exc}") from None
             settings.update(overrides)
         return settings
 
