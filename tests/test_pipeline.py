@@ -210,3 +210,50 @@ def test_a_run_folder_from_before_a_new_setting_still_resumes(tmp_path):
     config = dataclasses.replace(config, policy_rollout_max_steps=None, wm2_agents={})
     Pipeline(config, run_dir, progress=False)._prepare()  # at their defaults, the missing fields match
     assert json.loads((run_dir / "config.json").read_text())["wm2_agents"] == {}
+
+
+_KILLED_STAGE = """
+import sys, time
+from sb3_worldmodel.pipeline import Pipeline, stages
+stages.STAGE_TIME_EVERY = 0.1
+Pipeline(stages.PipelineConfig(), sys.argv[1], progress=False)._stage("collect-wm1", lambda: time.sleep(600))
+"""
+
+
+def test_a_stage_killed_without_warning_and_resumed_records_the_time_of_both_calls(tmp_path):
+    import signal
+    import time
+
+    from sb3_worldmodel.pipeline import Pipeline
+
+    unfinished = tmp_path / "stages" / "collect-wm1.unfinished"
+
+    def seconds_so_far() -> float:  # written atomically: never half a file
+        return json.loads(unfinished.read_text())["seconds"] if unfinished.is_file() else 0.0
+
+    call = subprocess.Popen([sys.executable, "-c", _KILLED_STAGE, str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and seconds_so_far() < 0.5 and call.poll() is None:
+            time.sleep(0.1)
+    finally:
+        call.send_signal(signal.SIGKILL)
+        call.wait()
+    killed_at = json.loads(unfinished.read_text())
+    assert killed_at["calls"] == 1 and killed_at["seconds"] >= 0.5
+
+    Pipeline(PipelineConfig(), tmp_path, progress=False)._stage("collect-wm1", lambda: (time.sleep(0.2), (7, ""))[1])
+    record = json.loads((tmp_path / "stages" / "collect-wm1.json").read_text())
+    assert record["calls"] == 2 and record["seconds"] >= killed_at["seconds"] + 0.2 and record["env_frames"] == 7
+    assert not unfinished.exists()
+
+
+def test_an_unreadable_time_so_far_is_reported_and_left_out(tmp_path, capsys):
+    from sb3_worldmodel.pipeline import Pipeline
+
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "train-vae-wm1.unfinished").write_text('{"seconds": 12')  # cut off mid-write by hand
+    Pipeline(PipelineConfig(), tmp_path, progress=False)._stage("train-vae-wm1", lambda: (None, "done"))
+    assert "train-vae-wm1.unfinished: unreadable" in capsys.readouterr().out
+    record = json.loads((tmp_path / "stages" / "train-vae-wm1.json").read_text())
+    assert record["calls"] == 1 and record["seconds"] < 12

@@ -265,8 +265,11 @@ def write_report(run_dir: str | os.PathLike) -> Path:
         lines += ["## Stages", "", "| stage | wall time | env frames |", "|---|---:|---:|"]
         for record in stages:
             frames = record.get("env_frames")
+            calls = record.get("calls", 1)  # records from before the field: one call as far as they know
+            resumed = f" ({calls} calls)" if calls > 1 else ""
             lines.append(
-                f"| {record['stage']} | {record['seconds'] / 60:.1f} min | {'' if frames is None else f'{frames:,}'} |"
+                f"| {record['stage']} | {record['seconds'] / 60:.1f} min{resumed} | "
+                f"{'' if frames is None else f'{frames:,}'} |"
             )
         total = sum(record["seconds"] for record in stages)
         total_frames = sum(record.get("env_frames") or 0 for record in stages)

@@ -4,7 +4,9 @@
 collect (random) -> train-vae -> train-mdrnn = WM1 -> agents -> evaluate; iteration 2: collect (WM1 CMA-ES
 controller + random) -> train-vae -> train-mdrnn = WM2 -> agents -> evaluate; then the report. Each stage writes
 ``RUN_DIR/stages/NAME.json`` when it completes; a stage with that record is skipped, so a killed pipeline resumes
-where it stopped (and the stage that was cut off resumes inside, since every stage's command does).
+where it stopped (and the stage that was cut off resumes inside, since every stage's command does). A running
+stage keeps its time so far in ``RUN_DIR/stages/NAME.unfinished``, so the record of a resumed stage holds the time
+of every call that worked on it.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,6 +46,60 @@ class StageRecord:
     env_frames: int | None
     finished: float
     detail: str = ""
+    calls: int = 1
+    """How many calls of the pipeline worked on the stage: more than 1 when it was cut off and resumed."""
+
+
+STAGE_TIME_EVERY = 10.0
+"""Seconds between two writes of a running stage's time so far: what a killed call can lose of it."""
+
+
+class StageTime:
+    """
+    The wall time of one stage over every call that worked on it. The time so far is written to ``path`` every
+    :data:`STAGE_TIME_EVERY` seconds, from a thread, so that a call killed without warning still counts up to
+    its last write; the next call starts from there.
+
+    :param path: ``RUN_DIR/stages/NAME.unfinished``
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.earlier_seconds, self.earlier_calls = self._read()
+        self._start = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._write_until_stopped, name=f"time of {path.stem}", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> tuple[float, int]:
+        if not self.path.is_file():
+            return 0.0, 0
+        try:
+            data = json.loads(self.path.read_text())
+            return float(data["seconds"]), int(data["calls"])
+        except (ValueError, KeyError, TypeError) as error:
+            print(f"[pipeline] {self.path}: unreadable ({error!r}); the earlier calls' time is left out", flush=True)
+            return 0.0, 0
+
+    @property
+    def seconds(self) -> float:
+        return self.earlier_seconds + time.perf_counter() - self._start
+
+    @property
+    def calls(self) -> int:
+        return self.earlier_calls + 1
+
+    def write(self) -> None:
+        text = json.dumps({"seconds": self.seconds, "calls": self.calls})
+        atomic_write(self.path, lambda tmp: Path(tmp).write_text(text))
+
+    def _write_until_stopped(self) -> None:
+        while not self._stop.wait(STAGE_TIME_EVERY):
+            self.write()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 class Pipeline:
@@ -92,12 +149,19 @@ class Pipeline:
             print(f"[pipeline] {name}: done already, skipped")
             return
         print(f"[pipeline] {name} ...", flush=True)
-        start = time.perf_counter()
-        frames, detail = run()
-        record = StageRecord(name, time.perf_counter() - start, frames, time.time(), detail)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        clock = StageTime(marker.with_suffix(".unfinished"))
+        try:
+            frames, detail = run()
+        finally:
+            clock.stop()
+            clock.write()
+        record = StageRecord(name, clock.seconds, frames, time.time(), detail, clock.calls)
         atomic_write(marker, lambda tmp: Path(tmp).write_text(json.dumps(dataclasses.asdict(record), indent=2)))
+        clock.path.unlink()
         self.records.append(record)
-        print(f"[pipeline] {name}: {record.seconds / 60:.1f} min. {detail}", flush=True)
+        calls = f" over {record.calls} calls" if record.calls > 1 else ""
+        print(f"[pipeline] {name}: {record.seconds / 60:.1f} min{calls}. {detail}", flush=True)
 
     # --- stages ------------------------------------------------------------------------------------------------
     def _collect(
@@ -263,9 +327,10 @@ class Pipeline:
 
     def summary(self, report: Path) -> str:
         ran = sum(r.seconds for r in self.records)
+        earlier = " (with the earlier calls of resumed stages)" if any(r.calls > 1 for r in self.records) else ""
         lines = [
-            f"[pipeline] {len(self.records)} stage(s) run in {ran / 60:.1f} min, {len(self.skipped)} skipped "
-            f"(done already). Report: {report}"
+            f"[pipeline] {len(self.records)} stage(s) run in {ran / 60:.1f} min{earlier}, {len(self.skipped)} "
+            f"skipped (done already). Report: {report}"
         ]
         text = report.read_text()
         start = text.find("| agent |")
