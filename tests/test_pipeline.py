@@ -159,7 +159,7 @@ def test_bad_pipeline_settings_are_named(tmp_path):
         load_pipeline_config("smoke", bad)
 
 
-def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_config(tmp_path):
+def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_config(tmp_path, monkeypatch):
     override = tmp_path / "override.yaml"
     override.write_text(
         "agents: {ppo: {config: ppo_tuned, timesteps: 1000}}\n"
@@ -172,6 +172,15 @@ def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_confi
     assert (wm1.timesteps, wm1.n_steps, wm1.use_sde, wm1.batch_size) == (1000, tuned.n_steps, True, tuned.batch_size)
     assert (wm2.timesteps, wm2.n_steps, wm2.batch_size) == (1000, tuned.n_steps, 64)  # over agents, on WM2 only
     assert (baseline.timesteps, baseline.n_envs, baseline.use_sde) == (PPOConfig().timesteps, 2, False)
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "short.yaml").write_text("algo: ppo\nn_steps: 48\n")
+    (tmp_path / "configs" / "run.yaml").write_text("wm2_agents: {ppo: {config: short.yaml}}\n")
+    monkeypatch.chdir(tmp_path / "configs")  # beside the file, and from elsewhere: the same file
+    here = load_pipeline_config("smoke", "run.yaml")
+    monkeypatch.chdir(tmp_path.parent)
+    elsewhere = load_pipeline_config("smoke", tmp_path / "configs" / "run.yaml")
+    assert here.to_dict() == elsewhere.to_dict()
+    assert load_config("ppo", elsewhere.agent_settings("ppo", "wm2")).n_steps == 48
     override.write_text("agents: {ppo: {config: no_such_config}}\n")
     with pytest.raises(UserError, match="agents: ppo: config 'no_such_config'.*shipped: .*ppo_tuned"):
         load_pipeline_config("smoke", override)

@@ -175,6 +175,7 @@ def load_pipeline_config(
     where = f"preset '{preset}'"
     if config_file is not None:
         override = read_yaml(Path(config_file))
+        _agent_configs_beside(override, Path(config_file).parent)
         for key, value in override.items():  # one level of merging for the nested sections
             if isinstance(value, dict) and isinstance(data.get(key), dict):
                 data[key] = {**data[key], **value}
@@ -184,6 +185,19 @@ def load_pipeline_config(
     if experiments is not None:
         data["experiments"] = experiments
     return PipelineConfig.from_dict(data, where)
+
+
+def _agent_configs_beside(data: dict[str, Any], folder: Path) -> None:
+    """A relative YAML path in an agent section's ``config`` key names a file beside the config that holds it."""
+    for section in AGENT_SECTIONS:
+        agents = data.get(section)
+        for settings in agents.values() if isinstance(agents, dict) else ():
+            name = settings.get("config") if isinstance(settings, dict) else None
+            looks_like_path = isinstance(name, str) and (
+                "/" in name or os.sep in name or name.endswith((".yaml", ".yml"))
+            )
+            if looks_like_path and not os.path.isabs(name):
+                settings["config"] = os.path.abspath(folder / name)  # absolute: a resume from elsewhere matches
 
 
 def read_experiments() -> dict[int, dict[str, Any]]:
