@@ -11,32 +11,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from sb3_worldmodel._version import __version__
-from sb3_worldmodel.agents.configs import CMAESConfig
-from sb3_worldmodel.agents.folder import load_agent
-from sb3_worldmodel.agents.registry import ALGOS, SB3_ALGOS
-from sb3_worldmodel.agents.train import train_agent
-from sb3_worldmodel.bench import SECTIONS, run_bench
-from sb3_worldmodel.curves import plot_learning_curves, read_learning_curve
-from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
-from sb3_worldmodel.data.rollouts import RolloutWorkerError
-from sb3_worldmodel.dream import DreamConfig, head_metrics, write_dream_video
 from sb3_worldmodel.errors import Terminated, UserError
-from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.files import atomic_write, check_output_file, shipped_names
-from sb3_worldmodel.models.world_model import WorldModel, init_world_model
 from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
 from sb3_worldmodel.parallel.lifetime import sigterm_as_interrupt
-from sb3_worldmodel.pipeline.config import PRESETS
-from sb3_worldmodel.pipeline.report import write_report
-from sb3_worldmodel.pipeline.stages import run_pipeline
-from sb3_worldmodel.play import play
-from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
-from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
-
-Handler = Callable[[argparse.Namespace], None]
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -49,10 +28,18 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
         return super()._get_help_string(action)
 
 
-def _add(subparsers, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
-    parser = subparsers.add_parser(name, help=help, description=help, formatter_class=_HelpFormatter)
-    parser.set_defaults(handler=handler)
-    return parser
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {}
+"""Each subcommand: its one-line help, and the function that adds its flags and handler."""
+
+
+def _command(name: str, help: str) -> Callable:
+    """Register a subcommand under ``name``, with ``help`` (its description too), for :func:`build_parser`."""
+
+    def register(add_flags: Callable[[argparse.ArgumentParser], None]) -> Callable[[argparse.ArgumentParser], None]:
+        COMMANDS[name] = (help, add_flags)
+        return add_flags
+
+    return register
 
 
 def positive_int(text: str) -> int:
@@ -72,15 +59,18 @@ def _default(source: Any, name: str) -> Any:
 
 # --- init-wm ---------------------------------------------------------------------------------------------------
 def _init_wm(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.models.world_model import init_world_model
+
     check_output_file(args.out, f"--out '{args.out}'")
     init_world_model(args.seed).save(args.out)
     print(f"wrote an untrained world model to {args.out}")
 
 
-def _register_init_wm(subparsers) -> None:
-    parser = _add(
-        subparsers, "init-wm", "Write an untrained (randomly initialised) world model (Experiment 1).", _init_wm
-    )
+@_command("init-wm", "Write an untrained (randomly initialised) world model (Experiment 1).")
+def _register_init_wm(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.models.world_model import init_world_model
+
+    parser.set_defaults(handler=_init_wm)
     parser.add_argument("--out", required=True, help="checkpoint file to write")
     parser.add_argument(
         "--seed",
@@ -94,17 +84,22 @@ def _register_init_wm(subparsers) -> None:
 def _info(args: argparse.Namespace) -> None:
     import json
 
+    from sb3_worldmodel.models.world_model import WorldModel
+
     model = WorldModel.load(args.checkpoint)
     print(json.dumps({"config": model.config.to_dict(), "provenance": model.provenance}, indent=2, default=str))
 
 
-def _register_info(subparsers) -> None:
-    parser = _add(subparsers, "info", "Print a world-model checkpoint's config and provenance as JSON.", _info)
+@_command("info", "Print a world-model checkpoint's config and provenance as JSON.")
+def _register_info(parser: argparse.ArgumentParser) -> None:
+    parser.set_defaults(handler=_info)
     parser.add_argument("checkpoint", help="world-model checkpoint file")
 
 
 # --- bench -----------------------------------------------------------------------------------------------------
 def _bench(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.bench import SECTIONS, run_bench
+
     unknown = sorted(set(args.sections or []) - set(SECTIONS))
     if unknown:
         raise UserError(f"--sections: unknown section(s) {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
@@ -117,13 +112,11 @@ def _bench(args: argparse.Namespace) -> None:
         print(f"wrote {args.out}")
 
 
-def _register_bench(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "bench",
-        "Measure env steps/s (stock vs fast), world-model wrapper cost, encode, collection and VAE training speed.",
-        _bench,
-    )
+@_command(
+    "bench", "Measure env steps/s (stock vs fast), world-model wrapper cost, encode, collection and VAE training speed."
+)
+def _register_bench(parser: argparse.ArgumentParser) -> None:
+    parser.set_defaults(handler=_bench)
     parser.add_argument("--sections", nargs="+", help="run only these sections (default: all)")
     parser.add_argument("--quick", action="store_true", help="fewer steps and repeats: a smoke run, noisier figures")
     parser.add_argument("--out", help="also write the markdown table to this file")
@@ -188,6 +181,10 @@ class _one_line_warnings:
 
 
 def _train(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.agents.registry import SB3_ALGOS
+    from sb3_worldmodel.agents.train import train_agent
+    from sb3_worldmodel.dream import DreamConfig
+
     per_algo = {
         "timesteps": SB3_ALGOS,
         "n_envs": SB3_ALGOS,
@@ -247,15 +244,18 @@ def _train(args: argparse.Namespace) -> None:
     print(f"agent in {out}; evaluate it with: sb3-wm evaluate {out}")
 
 
-def _register_train(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "train",
-        "Train a CMA-ES controller or an SB3 agent (PPO, DDPG, SAC, TQC) on world-model observations (or an SB3 "
-        "agent on pixels) into an "
-        "agent folder; rerun the same command to resume.",
-        _train,
-    )
+@_command(
+    "train",
+    "Train a CMA-ES controller or an SB3 agent (PPO, DDPG, SAC, TQC) on world-model observations (or an SB3 "
+    "agent on pixels) into an agent folder; rerun the same command to resume.",
+)
+def _register_train(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.agents.configs import CMAESConfig
+    from sb3_worldmodel.agents.registry import ALGOS
+    from sb3_worldmodel.agents.train import train_agent
+    from sb3_worldmodel.dream import DreamConfig
+
+    parser.set_defaults(handler=_train)
     parser.add_argument("algo", choices=ALGOS, help="algorithm")
     obs = parser.add_mutually_exclusive_group(required=True)
     obs.add_argument(
@@ -355,6 +355,9 @@ def _register_train(subparsers) -> None:
 
 # --- dream -----------------------------------------------------------------------------------------------------
 def _dream(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.agents.folder import load_agent
+    from sb3_worldmodel.dream import head_metrics, write_dream_video
+
     if (args.video is None) == (args.heads is None):
         raise UserError("give one of --video FILE (a dream as an mp4) and --heads DIR (reward and done prediction)")
     if args.heads is not None:
@@ -377,14 +380,15 @@ def _dream(args: argparse.Namespace) -> None:
     )
 
 
-def _register_dream(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "dream",
-        "Dream one episode in the world model (the MDN-RNN samples z, reward and done) and write the VAE decoder's "
-        "frames as an mp4; or measure its reward and done heads on recorded rollouts.",
-        _dream,
-    )
+@_command(
+    "dream",
+    "Dream one episode in the world model (the MDN-RNN samples z, reward and done) and write the VAE decoder's "
+    "frames as an mp4; or measure its reward and done heads on recorded rollouts.",
+)
+def _register_dream(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.dream import write_dream_video
+
+    parser.set_defaults(handler=_dream)
     parser.add_argument("wm", metavar="WM", help="world-model checkpoint")
     parser.add_argument("--video", metavar="FILE", help="mp4 file to write")
     parser.add_argument(
@@ -406,6 +410,8 @@ def _register_dream(subparsers) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.evaluate import evaluate_folder
+
     with _one_line_warnings("evaluate"):
         result, path = evaluate_folder(
             args.agent_dir,
@@ -427,13 +433,13 @@ def _evaluate(args: argparse.Namespace) -> None:
         print(f"wrote {video}")
 
 
-def _register_evaluate(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "evaluate",
-        "Evaluate an agent folder on N fixed seeds (S .. S+N-1): mean ± std, per-episode returns to JSON.",
-        _evaluate,
-    )
+@_command(
+    "evaluate", "Evaluate an agent folder on N fixed seeds (S .. S+N-1): mean ± std, per-episode returns to JSON."
+)
+def _register_evaluate(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.evaluate import evaluate_folder
+
+    parser.set_defaults(handler=_evaluate)
     parser.add_argument(
         "agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME"
     )
@@ -470,6 +476,8 @@ def _register_evaluate(subparsers) -> None:
 
 
 def _play(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.play import play
+
     with _one_line_warnings("play"):
         result = play(args.agent_dir, args.video, seed=args.seed, which=args.which, max_episode_steps=args.max_steps)
     print(f"{args.agent_dir} on seed {result.seed}: return {result.episode_return:.1f} in {result.length} steps")
@@ -477,14 +485,15 @@ def _play(args: argparse.Namespace) -> None:
         print(f"wrote {result.video} ({result.frames} frames)")
 
 
-def _register_play(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "play",
-        "Play one episode as a side-by-side video: the real frame, the VAE's reconstruction and the MDN-RNN's "
-        "predicted next frame (world-model agents), with the running score and the actions.",
-        _play,
-    )
+@_command(
+    "play",
+    "Play one episode as a side-by-side video: the real frame, the VAE's reconstruction and the MDN-RNN's "
+    "predicted next frame (world-model agents), with the running score and the actions.",
+)
+def _register_play(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.play import play
+
+    parser.set_defaults(handler=_play)
     parser.add_argument(
         "agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME"
     )
@@ -528,6 +537,10 @@ def _fraction(text: str) -> float:
 
 
 def _collect(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.agents.folder import load_agent
+    from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
+    from sb3_worldmodel.data.rollouts import RolloutWorkerError
+
     config = CollectConfig(
         out=args.out,
         rollouts=args.rollouts,
@@ -550,14 +563,15 @@ def _collect(args: argparse.Namespace) -> None:
     print(summary)
 
 
-def _register_collect(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "collect",
-        "Collect CarRacing-v3 rollouts (frames resized to 64x64, actions, rewards) into a folder, one .npz each; "
-        "rerun the same command to resume.",
-        _collect,
-    )
+@_command(
+    "collect",
+    "Collect CarRacing-v3 rollouts (frames resized to 64x64, actions, rewards) into a folder, one .npz each; "
+    "rerun the same command to resume.",
+)
+def _register_collect(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.data.collect import CollectConfig
+
+    parser.set_defaults(handler=_collect)
     parser.add_argument("--out", required=True, metavar="DIR", help="rollout folder to write (or add to)")
     parser.add_argument(
         "--rollouts", required=True, type=positive_int, metavar="N", help="rollouts; rollout i uses seed S + i"
@@ -640,20 +654,23 @@ def _add_training_flags(parser: argparse.ArgumentParser, config_class: type) -> 
 
 
 def _train_vae(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
+
     config = _config_from_args(VAETrainConfig, args)
     with _one_line_warnings("train-vae"):
         result = train_vae(config)
     _print_training_result(result, "VAE")
 
 
-def _register_train_vae(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "train-vae",
-        "Train the VAE on the frames of rollout folders; keeps the best epoch by validation loss, writes "
-        "<out>.last.pt, .csv, .tb/ and .recon.png beside it; rerun the same command to resume.",
-        _train_vae,
-    )
+@_command(
+    "train-vae",
+    "Train the VAE on the frames of rollout folders; keeps the best epoch by validation loss, writes "
+    "<out>.last.pt, .csv, .tb/ and .recon.png beside it; rerun the same command to resume.",
+)
+def _register_train_vae(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.training.vae import VAETrainConfig
+
+    parser.set_defaults(handler=_train_vae)
     parser.add_argument("--out", required=True, metavar="FILE", help="VAE checkpoint to write (the best epoch)")
     _add_training_flags(parser, VAETrainConfig)
     parser.add_argument(
@@ -682,20 +699,23 @@ def _register_train_vae(subparsers) -> None:
 
 
 def _train_mdrnn(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
+
     config = _config_from_args(MDRNNTrainConfig, args)
     with _one_line_warnings("train-mdrnn"):
         result = train_mdrnn(config)
     _print_training_result(result, "world model")
 
 
-def _register_train_mdrnn(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "train-mdrnn",
-        "Train the MDN-RNN on VAE-encoded rollouts (encodings cached, see --cache-dir) and write the world model "
-        "(VAE + MDRNN) that WorldModelObsWrapper loads; rerun the same command to resume.",
-        _train_mdrnn,
-    )
+@_command(
+    "train-mdrnn",
+    "Train the MDN-RNN on VAE-encoded rollouts (encodings cached, see --cache-dir) and write the world model "
+    "(VAE + MDRNN) that WorldModelObsWrapper loads; rerun the same command to resume.",
+)
+def _register_train_mdrnn(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig
+
+    parser.set_defaults(handler=_train_mdrnn)
     parser.add_argument("--vae", required=True, metavar="FILE", help="VAE checkpoint from `sb3-wm train-vae`")
     parser.add_argument("--out", required=True, metavar="FILE", help="world-model checkpoint to write (the best)")
     _add_training_flags(parser, MDRNNTrainConfig)
@@ -752,18 +772,22 @@ def _experiment_list(text: str) -> list[int]:
 
 
 def _pipeline(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.pipeline.stages import run_pipeline
+
     run_pipeline(args.preset, args.config, args.out, args.experiments, progress=not args.no_progress)
 
 
-def _register_pipeline(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "pipeline",
-        "Run Experiments 1-6 end to end: collect -> train-vae -> train-mdrnn -> agents -> evaluate for WM1, then\n"
-        "iteration 2 (WM1 controller + random rollouts -> WM2 -> agents -> evaluate), then the report.\n"
-        "Completed stages are skipped, so the same command resumes a killed run.",
-        _pipeline,
-    )
+@_command(
+    "pipeline",
+    "Run Experiments 1-6 end to end: collect -> train-vae -> train-mdrnn -> agents -> evaluate for WM1, then\n"
+    "iteration 2 (WM1 controller + random rollouts -> WM2 -> agents -> evaluate), then the report.\n"
+    "Completed stages are skipped, so the same command resumes a killed run.",
+)
+def _register_pipeline(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.pipeline.config import PRESETS
+    from sb3_worldmodel.pipeline.stages import run_pipeline
+
+    parser.set_defaults(handler=_pipeline)
     parser.add_argument(
         "--preset",
         choices=PRESETS,
@@ -780,17 +804,22 @@ def _register_pipeline(subparsers) -> None:
 
 
 def _report(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.pipeline.report import write_report
+
     print(f"wrote {write_report(args.run_dir)}")
 
 
-def _register_report(subparsers) -> None:
-    parser = _add(
-        subparsers, "report", "Write RUN_DIR/report.md: Table I beside the paper's, Figs. 4-5, time per stage.", _report
-    )
+@_command("report", "Write RUN_DIR/report.md: Table I beside the paper's, Figs. 4-5, time per stage.")
+def _register_report(parser: argparse.ArgumentParser) -> None:
+    parser.set_defaults(handler=_report)
     parser.add_argument("run_dir", help="a run folder written by sb3-wm pipeline")
 
 
 def _curves(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from sb3_worldmodel.curves import plot_learning_curves, read_learning_curve
+
     curves = [read_learning_curve(folder) for folder in args.agent_dirs]
     if args.out is not None:
         check_output_file(args.out, "--out")
@@ -808,13 +837,14 @@ def _curves(args: argparse.Namespace) -> None:
         )
 
 
-def _register_curves(subparsers) -> None:
-    parser = _add(
-        subparsers,
-        "curves",
-        "Learning curves of agent folders (env steps against mean return) and the steps each took to reach a score.",
-        _curves,
-    )
+@_command(
+    "curves",
+    "Learning curves of agent folders (env steps against mean return) and the steps each took to reach a score.",
+)
+def _register_curves(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.curves import plot_learning_curves
+
+    parser.set_defaults(handler=_curves)
     parser.add_argument("agent_dirs", nargs="+", metavar="AGENT_DIR", help="agent folders (or pretrained:NAME)")
     parser.add_argument("--out", metavar="FILE.png", help="write the figure here; None: print the summary only")
     parser.add_argument(
@@ -825,24 +855,12 @@ def _register_curves(subparsers) -> None:
     )
 
 
-REGISTRARS = [
-    _register_init_wm,
-    _register_info,
-    _register_bench,
-    _register_train,
-    _register_evaluate,
-    _register_play,
-    _register_dream,
-    _register_collect,
-    _register_train_vae,
-    _register_train_mdrnn,
-    _register_pipeline,
-    _register_report,
-    _register_curves,
-]
-
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """
+    The ``sb3-wm`` parser: every command with its flags, or, for ``command``, that command's flags only (the others
+    get their one-line help). A command's flags show defaults read from the modules that run it, so building only
+    the command at hand imports only what it needs: ``sb3-wm --help`` imports neither torch nor SB3.
+    """
     parser = argparse.ArgumentParser(
         prog="sb3-wm",
         description="World Models for Stable-Baselines3 agents on CarRacing-v3.",
@@ -850,13 +868,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for register in REGISTRARS:
-        register(subparsers)
+    for name, (help, add_flags) in COMMANDS.items():
+        subparser = subparsers.add_parser(name, help=help, description=help, formatter_class=_HelpFormatter)
+        if command in (None, name):
+            add_flags(subparser)
     return parser
 
 
+def _command_in(argv: Sequence[str]) -> str:
+    """The command that ``argv`` runs: its first word that is not an option ("" when there is none)."""
+    return next((word for word in argv if not word.startswith("-")), "")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command_in(argv)).parse_args(argv)
     try:
         with sigterm_as_interrupt():
             args.handler(args)

@@ -64,3 +64,33 @@ def test_help_shows_zero_defaults():
     text = subparsers()["init-wm"].format_help()
     assert "(default: 0)" in text
     assert issubclass(_HelpFormatter, argparse.ArgumentDefaultsHelpFormatter)
+
+
+_HELP_IMPORTS = """
+import contextlib, io, sys
+import gymnasium as gym
+from sb3_worldmodel.cli import main
+from sb3_worldmodel.envs import FAST_ENV_ID
+with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.suppress(SystemExit):
+    main(["--help"])
+assert "train-mdrnn" in out.getvalue(), out.getvalue()
+gym.spec(FAST_ENV_ID)  # importing the package registered the fast env
+print(" ".join(name for name in ("torch", "stable_baselines3", "Box2D", "pygame", "cma") if name in sys.modules))
+"""
+
+
+def test_top_level_help_and_the_package_import_none_of_the_heavy_libraries():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _HELP_IMPORTS], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == ""
+
+
+def test_a_command_builds_its_own_flags_and_only_the_one_help_of_the_others():
+    parser = build_parser("evaluate")
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    flags = {name: {a.dest for a in sub._actions} for name, sub in action.choices.items()}
+    assert {"episodes", "workers"} <= flags["evaluate"] and flags["train"] == {"help"}
+    assert set(flags) == set(subparsers())  # every command is still listed, with its help

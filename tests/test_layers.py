@@ -14,7 +14,7 @@ PACKAGE = "sb3_worldmodel"
 ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 LAYERS: list[tuple[str, ...]] = [
-    ("_version", "errors", "files", "settings", "train"),  # foundation: errors, file utilities, typed settings
+    ("_lazy", "_version", "errors", "files", "settings", "train"),  # foundation: errors, files, typed settings
     ("parallel",),  # backend settings, Ray (the only module that imports it)
     ("envs",),  # fast CarRacing, env factory
     ("data",),  # rollout format, collection, datasets, preprocessing
@@ -173,3 +173,15 @@ def test_checker_flags_imports_of_the_package_root(toy_package: Path):
     (toy_package / "data" / "meta.py").write_text("from sb3_worldmodel import __version__\n")
     problems = layer_violations(read_imports(toy_package))
     assert problems and "package root" in problems[0]
+
+
+def test_every_name_a_package_exports_imports_from_its_module():
+    import importlib
+
+    for path in sorted(ROOT.rglob("__init__.py")):
+        package = importlib.import_module(module_name(path, ROOT))
+        for name in package.__all__:
+            getattr(package, name)  # AttributeError (or ImportError) names the broken entry
+        assert set(package.__all__) <= set(dir(package))
+        with pytest.raises(AttributeError, match="has no attribute 'no_such_name'"):
+            package.no_such_name  # noqa: B018

@@ -15,7 +15,7 @@ pygame calls with the same arguments wherever they can change a pixel of the fra
   envs in one process (lock-step CMA-ES, a DummyVecEnv) keep one 6 MB working set in cache, not 6 MB each;
 * caches the font, the rendered score text per value, the grass geometry and the road geometry.
 
-Importing this module registers ``"sb3_worldmodel/CarRacingFast-v3"`` with Gymnasium.
+Gymnasium makes it as ``"sb3_worldmodel/CarRacingFast-v3"`` (:mod:`sb3_worldmodel.envs.registration`).
 """
 
 from __future__ import annotations
@@ -33,11 +33,7 @@ from gymnasium.envs.box2d import car_racing as _cr
 from gymnasium.envs.box2d.car_racing import CarRacing, FrictionDetector
 from pygame import gfxdraw
 
-STOCK_ENV_ID = "CarRacing-v3"
-FAST_ENV_ID = "sb3_worldmodel/CarRacingFast-v3"
-# ``gym.make`` imports the module before the lookup, so this form also works in fresh (spawned) processes.
-FAST_ENV_ID_QUALIFIED = f"sb3_worldmodel.envs:{FAST_ENV_ID}"
-DEFAULT_ENV_ID = FAST_ENV_ID
+from sb3_worldmodel.envs.registration import FAST_ENV_ID, STOCK_ENV_ID
 
 # Gymnasium releases whose CarRacing FastCarRacing was checked against (pixel-identity tests).
 # 1.3 and older differ in the HUD score format, so they are not covered by the fast path.
@@ -451,21 +447,3 @@ class FastCarRacing(CarRacing):
             color = grass_color if i < _N_GRASS else [int(c) for c in road_colors[i - _N_GRASS]]
             aapolygon(canvas, poly, color)
             filled_polygon(canvas, poly, color)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Registration
-# --------------------------------------------------------------------------------------------------------------
-def _register() -> None:
-    if FAST_ENV_ID in gym.registry:
-        return
-    stock = gym.spec(STOCK_ENV_ID)
-    gym.register(
-        id=FAST_ENV_ID,
-        entry_point="sb3_worldmodel.envs.car_racing:FastCarRacing",
-        max_episode_steps=stock.max_episode_steps,
-        reward_threshold=stock.reward_threshold,
-    )
-
-
-_register()

@@ -3,28 +3,15 @@ The World Model's networks and their files: :class:`ConvVAE`, :class:`MDRNN`, :c
 preprocessing, what the wrappers load) and the one-file checkpoint format (:mod:`.checkpoint`).
 """
 
-from sb3_worldmodel.models.checkpoint import load_checkpoint, save_checkpoint
-from sb3_worldmodel.models.device import resolve_device
-from sb3_worldmodel.models.mdrnn import MDRNN, LSTMState, MDRNNLoss, MDRNNOutput, gmm_nll, mdrnn_loss
-from sb3_worldmodel.models.vae import ConvVAE, encoder_layers, frames_to_tensor, load_vae, vae_loss
-from sb3_worldmodel.models.world_model import WorldModel, WorldModelConfig, init_world_model
+from sb3_worldmodel._lazy import lazy_exports
 
-__all__ = [
-    "MDRNN",
-    "ConvVAE",
-    "LSTMState",
-    "MDRNNLoss",
-    "MDRNNOutput",
-    "WorldModel",
-    "WorldModelConfig",
-    "encoder_layers",
-    "frames_to_tensor",
-    "gmm_nll",
-    "init_world_model",
-    "load_checkpoint",
-    "load_vae",
-    "mdrnn_loss",
-    "resolve_device",
-    "save_checkpoint",
-    "vae_loss",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "sb3_worldmodel.models.checkpoint": ["load_checkpoint", "save_checkpoint"],
+        "sb3_worldmodel.models.device": ["resolve_device"],
+        "sb3_worldmodel.models.mdrnn": ["MDRNN", "LSTMState", "MDRNNLoss", "MDRNNOutput", "gmm_nll", "mdrnn_loss"],
+        "sb3_worldmodel.models.vae": ["ConvVAE", "encoder_layers", "frames_to_tensor", "load_vae", "vae_loss"],
+        "sb3_worldmodel.models.world_model": ["WorldModel", "WorldModelConfig", "init_world_model"],
+    },
+)

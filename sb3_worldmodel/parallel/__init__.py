@@ -5,12 +5,17 @@ Where the work of many episodes runs: worker processes on this machine, or Ray a
 the rest of the package asks for it only when ``BackendConfig.name == "ray"``.
 """
 
-from sb3_worldmodel.parallel.backend import (
-    BACKENDS,
-    DEFAULT_TASK_TIMEOUT,
-    BackendConfig,
-    available_cpus,
-    default_workers,
-)
+from sb3_worldmodel._lazy import lazy_exports
 
-__all__ = ["BACKENDS", "DEFAULT_TASK_TIMEOUT", "BackendConfig", "available_cpus", "default_workers"]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "sb3_worldmodel.parallel.backend": [
+            "BACKENDS",
+            "DEFAULT_TASK_TIMEOUT",
+            "BackendConfig",
+            "available_cpus",
+            "default_workers",
+        ],
+    },
+)

@@ -3,16 +3,13 @@
 (:mod:`.stages`), then ``report.md`` with Table I and the figures (:mod:`.report`).
 """
 
-from sb3_worldmodel.pipeline.config import PRESETS, PipelineConfig, load_pipeline_config, read_experiments
-from sb3_worldmodel.pipeline.report import write_report
-from sb3_worldmodel.pipeline.stages import Pipeline, run_pipeline
+from sb3_worldmodel._lazy import lazy_exports
 
-__all__ = [
-    "PRESETS",
-    "Pipeline",
-    "PipelineConfig",
-    "load_pipeline_config",
-    "read_experiments",
-    "run_pipeline",
-    "write_report",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "sb3_worldmodel.pipeline.config": ["PRESETS", "PipelineConfig", "load_pipeline_config", "read_experiments"],
+        "sb3_worldmodel.pipeline.report": ["write_report"],
+        "sb3_worldmodel.pipeline.stages": ["Pipeline", "run_pipeline"],
+    },
+)

@@ -3,19 +3,13 @@ Training the World Model: one epoch loop (:mod:`.loop`) that the VAE (:mod:`.vae
 MDN-RNN (:mod:`.mdrnn`, ``sb3-wm train-mdrnn``) share.
 """
 
-from sb3_worldmodel.training.loop import EpochLoop, TrainingFiles, TrainResult
-from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, encode_rollouts, latent_cache_dir, train_mdrnn
-from sb3_worldmodel.training.vae import VAETrainConfig, save_reconstruction_grid, train_vae
+from sb3_worldmodel._lazy import lazy_exports
 
-__all__ = [
-    "EpochLoop",
-    "MDRNNTrainConfig",
-    "TrainResult",
-    "TrainingFiles",
-    "VAETrainConfig",
-    "encode_rollouts",
-    "latent_cache_dir",
-    "save_reconstruction_grid",
-    "train_mdrnn",
-    "train_vae",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "sb3_worldmodel.training.loop": ["EpochLoop", "TrainingFiles", "TrainResult"],
+        "sb3_worldmodel.training.mdrnn": ["MDRNNTrainConfig", "encode_rollouts", "latent_cache_dir", "train_mdrnn"],
+        "sb3_worldmodel.training.vae": ["VAETrainConfig", "save_reconstruction_grid", "train_vae"],
+    },
+)
