@@ -471,15 +471,15 @@ def test_training_input_errors(wm_path, tmp_path):
         train_agent("ppo", tmp_path / "full", wm_path, config=SB3_TEST_CONFIG)
 
 
-@pytest.mark.parametrize("algo", ["sac", "tqc"])
-def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, wm_path, tmp_path):
+@pytest.mark.parametrize(("algo", "use_sde"), [("sac", False), ("tqc", True)])
+def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, use_sde, wm_path, tmp_path):
     from sb3_worldmodel.agents import WorldModelExtractor
 
     out = tmp_path / algo
-    config = {**SB3_TEST_CONFIG, "learning_starts": 50, "batch_size": 16, "buffer_size": 1000}
+    config = {**SB3_TEST_CONFIG, "learning_starts": 50, "batch_size": 16, "buffer_size": 1000, "use_sde": use_sde}
     train_agent(algo, out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
-    agent = load_agent(out, which="last")
-    assert type(agent.policy).__name__ == algo.upper()
+    agent = load_agent(out, which="last")  # acting objects rebuilt from the config: gSDE's actor has other layers
+    assert type(agent.policy).__name__ == algo.upper() and agent.policy.policy.actor.use_sde == use_sde
     extractor = agent.policy.policy.actor.features_extractor
     assert isinstance(extractor, WorldModelExtractor) and extractor.features_dim == 512
     if algo == "tqc":

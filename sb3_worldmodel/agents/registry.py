@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
@@ -120,9 +121,14 @@ def acting_objects(algo: str, config: AgentConfig, observation_space: Any, actio
     policy = kwargs["policy"]
     if isinstance(policy, str):
         policy = entry.sb3_class.policy_aliases[policy]
+    policy_kwargs = dict(kwargs["policy_kwargs"])
+    if issubclass(entry.sb3_class, OffPolicyAlgorithm) and "use_sde" in kwargs:
+        # SAC and TQC hand gSDE to their policy inside policy_kwargs (PPO passes it apart), so the saved
+        # policy_kwargs hold it and the actor's layers depend on it
+        policy_kwargs["use_sde"] = kwargs["use_sde"]
     return {
         "policy_class": policy,
-        "policy_kwargs": kwargs["policy_kwargs"],
+        "policy_kwargs": policy_kwargs,
         "observation_space": observation_space,
         "action_space": action_space,
         "lr_schedule": _constant_zero,
