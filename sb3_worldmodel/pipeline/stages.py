@@ -158,7 +158,7 @@ class Pipeline:
             clock.write()
         record = StageRecord(name, clock.seconds, frames, time.time(), detail, clock.calls)
         atomic_write(marker, lambda tmp: Path(tmp).write_text(json.dumps(dataclasses.asdict(record), indent=2)))
-        clock.path.unlink()
+        clock.path.unlink(missing_ok=True)
         self.records.append(record)
         calls = f" over {record.calls} calls" if record.calls > 1 else ""
         print(f"[pipeline] {name}: {record.seconds / 60:.1f} min{calls}. {detail}", flush=True)
