@@ -49,13 +49,18 @@ def check_algo(algo: str) -> None:
         raise UserError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
 
 
+def names_a_file(config: str) -> bool:
+    """Whether a config name is written as a file (a folder in it, or a YAML suffix) rather than a shipped name."""
+    return os.sep in config or "/" in config or config.endswith((".yaml", ".yml"))
+
+
 def packaged_config(config: str | os.PathLike) -> str | os.PathLike:
     """
     A config file: ``config`` itself, or for a bare name such as ``ppo_tuned`` that is not a file here, the
     config of that name shipped in the package (``train/agents/ppo_tuned.yaml``).
     """
     name = os.fspath(config)
-    if os.path.exists(name) or os.sep in name or "/" in name or name.endswith((".yaml", ".yml")):
+    if os.path.exists(name) or names_a_file(name):
         return config
     resource = importlib.resources.files(TRAIN_PACKAGE).joinpath("agents", f"{name}.yaml")
     if not resource.is_file():

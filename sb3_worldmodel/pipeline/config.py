@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sb3_worldmodel.agents.registry import ALGOS, config_file_settings, load_config
+from sb3_worldmodel.agents.registry import ALGOS, config_file_settings, load_config, names_a_file
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml
 from sb3_worldmodel.parallel.backend import BackendConfig
@@ -193,10 +193,7 @@ def _agent_configs_beside(data: dict[str, Any], folder: Path) -> None:
         agents = data.get(section)
         for settings in agents.values() if isinstance(agents, dict) else ():
             name = settings.get("config") if isinstance(settings, dict) else None
-            looks_like_path = isinstance(name, str) and (
-                "/" in name or os.sep in name or name.endswith((".yaml", ".yml"))
-            )
-            if looks_like_path and not os.path.isabs(name):
+            if isinstance(name, str) and names_a_file(name) and not os.path.isabs(name):
                 settings["config"] = os.path.abspath(folder / name)  # absolute: a resume from elsewhere matches
 
 
