@@ -37,6 +37,7 @@ from sb3_worldmodel.files import (
     resolve_path,
     write_json,
 )
+from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.parallel.backend import BackendConfig, default_workers
 from sb3_worldmodel.play import VideoFile
 
@@ -158,6 +159,7 @@ def evaluate_agent(
         "backend": backend.name,
         "seconds": round(time.perf_counter() - start, 3),
         "resumed_episodes": len(seeds) - len(todo),
+        "cpu": cpu_fingerprint(),  # of this process: a Ray cluster's workers may differ
     }
     return EvalResult(seeds, returns.tolist(), lengths.tolist(), deterministic, extra)
 

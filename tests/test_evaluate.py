@@ -13,6 +13,7 @@ from sb3_worldmodel import cli
 from sb3_worldmodel.agents import AgentSpec, EpisodeRunner, load_agent, train_agent
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent, evaluate_folder
+from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.models.world_model import init_world_model
 
 STEPS = 40  # episode length of every evaluation here
@@ -85,7 +86,10 @@ def test_cli_writes_json_and_video(cmaes_dir, tmp_path, capsys):
 
 def test_evaluate_folder_writes_where_asked(cmaes_dir, tmp_path):
     result, path = evaluate_folder(cmaes_dir, episodes=1, workers=0, out=tmp_path / "r.json", max_episode_steps=10)
-    assert path == tmp_path / "r.json" and json.loads(path.read_text())["returns"] == result.returns
+    written = json.loads(path.read_text())
+    assert path == tmp_path / "r.json" and written["returns"] == result.returns
+    # the CPU that scored it, since episodes replay exactly only on the same kind
+    assert written["cpu"] == cpu_fingerprint() and written["cpu"]["capability"] and written["cpu"]["model"]
 
 
 def _cli_error(argv, capsys) -> str:

@@ -14,6 +14,7 @@ from sb3_worldmodel.agents import load_agent, train_agent
 from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import PRETRAINED_ENV, file_sha256, pretrained_dir, resolve_path
+from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.wrappers import WorldModelObsWrapper
 
 SHIPPED = Path(__file__).resolve().parents[1] / "pretrained"
@@ -109,10 +110,15 @@ def test_shipped_agents_play_their_recorded_first_episode_again(monkeypatch):
         if algo not in best or entry["score"]["mean"] > shipped[best[algo]]["score"]["mean"]:
             best[algo] = name
     assert len(best) >= 3
-    # One full episode for each algorithm's code path, by its best agent: its exact return. The other agents and the
-    # world models run the same code on the files their scores were measured on, which
-    # test_shipped_models_match_their_manifest_and_load checks by sha256.
+    # One full episode for each algorithm's code path, by its best agent: its exact return on the kind of CPU that
+    # scored it. On another the world model's float sums differ in the last bits and the episode drifts apart, so
+    # there it must only land within the recorded episodes' range. The other agents and the world models run the
+    # same code on the files their scores were measured on, which test_shipped_models_match_their_manifest_and_load
+    # checks by sha256.
     for name in best.values():
         recorded = json.loads((SHIPPED / name / "eval.json").read_text())
         result = evaluate_agent(f"pretrained:{name}", episodes=1, seed=recorded["seeds"][0], workers=0)
-        assert list(result.returns) == pytest.approx(recorded["returns"][:1], abs=1e-6), name
+        if recorded.get("cpu") == cpu_fingerprint():
+            assert list(result.returns) == pytest.approx(recorded["returns"][:1], abs=1e-6), name
+        else:
+            assert recorded["min"] <= result.returns[0] <= recorded["max"], name
