@@ -556,6 +556,12 @@ def test_tqc_tuned_is_sac_tuned_with_distributional_critics():
     assert tqc == load_config("tqc", {name: getattr(sac, name) for name in shared})
 
 
+def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():
+    tuned, repeat2 = load_config("sac", "sac_tuned"), load_config("sac", "sac_repeat2")
+    assert (repeat2.action_repeat, repeat2.timesteps) == (2, 50_000)
+    assert repeat2 == dataclasses.replace(tuned, action_repeat=2, timesteps=50_000), "drifted from sac_tuned"
+
+
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
     tuned = load_config("sac", "sac_tuned")
     assert tuned.action_map == "clip_brake" and tuned.no_progress_penalty > 0 and tuned.gradient_steps == 2
