@@ -558,7 +558,6 @@ def test_tqc_tuned_is_sac_tuned_with_distributional_critics():
 
 def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():
     tuned, repeat2 = load_config("sac", "sac_tuned"), load_config("sac", "sac_repeat2")
-    assert (repeat2.action_repeat, repeat2.timesteps) == (2, 50_000)
     assert repeat2 == dataclasses.replace(tuned, action_repeat=2, timesteps=50_000), "drifted from sac_tuned"
 
 
