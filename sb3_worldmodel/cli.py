@@ -839,7 +839,8 @@ def _curves(args: argparse.Namespace) -> None:
 
 @_command(
     "curves",
-    "Learning curves of agent folders (env steps against mean return) and the steps each took to reach a score.",
+    "Learning curves of agent folders (env steps, or decisions where an agent holds each action, against mean return) "
+    "and the steps each took to reach a score.",
 )
 def _register_curves(parser: argparse.ArgumentParser) -> None:
     from sb3_worldmodel.curves import plot_learning_curves

@@ -26,7 +26,8 @@ class LearningCurve:
     """The folder's name and algorithm."""
     unit: str
     """What ``steps`` count: "env steps" (training env steps: SB3's timesteps, CMA-ES's training episodes' frames),
-    or "generations" (a CMA-ES run begun before its CSVs counted env steps)."""
+    "decisions (N frames each)" (an SB3 agent that holds each action for N frames: its timesteps are decisions), or
+    "generations" (a CMA-ES run begun before its CSVs counted env steps)."""
     steps: np.ndarray
     """Where each model-selection check ran."""
     selection_mean: np.ndarray
@@ -78,14 +79,16 @@ def read_learning_curve(agent_dir: str | os.PathLike) -> LearningCurve:
     selection, episodes = folder / "selection.csv", folder / "episodes.csv"
     steps, mean = _columns(selection, _rows(selection), "timesteps", "mean")
     train_steps, train_returns = _columns(episodes, _rows(episodes), "timesteps", "return")
-    return LearningCurve(label, "env steps", steps, mean, train_steps, train_returns)
+    repeat = int(info.get("action_repeat", 1))
+    unit = "env steps" if repeat == 1 else f"decisions ({repeat} frames each)"
+    return LearningCurve(label, unit, steps, mean, train_steps, train_returns)
 
 
 def plot_learning_curves(
     curves: list[LearningCurve], path: str | os.PathLike, threshold: float | None = 800.0, window: int = 20
 ) -> Path:
     """
-    One panel per unit (env steps, generations): each agent's model-selection means as markers and line, its
+    One panel per unit (env steps, decisions, generations): each agent's model-selection means as markers and line, its
     training returns as a rolling mean of ``window`` episodes, and ``threshold`` as a dashed line.
     """
     import matplotlib

@@ -20,6 +20,8 @@ def agents(wm_path, tmp_path_factory):
     config = {"max_episode_steps": 20, "eval_episodes": 1, "eval_every": 40, "vec_env": "dummy", "n_envs": 2}
     config.update(n_steps=20, batch_size=20)
     train_agent("ppo", root / "ppo", wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+    repeat = {**config, "action_repeat": 2}
+    train_agent("ppo", root / "repeat2", wm_path, config=repeat, timesteps=40, device="cpu", progress_bar=False)
     cmaes = {"max_episode_steps": 20, "eval_episodes": 1, "eval_every": 1, "popsize": 4, "generations": 2}
     train_agent("cmaes", root / "cmaes", wm_path, config=cmaes, workers=0, progress_bar=False)
     return root
@@ -42,6 +44,14 @@ def test_curves_read_the_selection_checks_and_find_the_first_reaching(agents):
     assert list(cmaes.steps) == list(cmaes.train_steps) and 4 <= cmaes.steps[0] < cmaes.steps[1] <= 2 * 4 * 20
     frames = json.loads((agents / "cmaes" / "agent.json").read_text())["env_frames"]
     assert 2 <= frames - cmaes.steps[1] <= 2 * 20  # what is left: the two selection episodes
+
+
+def test_an_agent_holding_each_action_for_two_frames_counts_decisions_not_env_steps(agents, tmp_path):
+    curve = read_learning_curve(agents / "repeat2")
+    assert curve.unit == "decisions (2 frames each)" and list(curve.steps) == [40]
+    # its own panel beside the env steps one: the two x axes count different things
+    plot_learning_curves([curve, read_learning_curve(agents / "ppo")], tmp_path / "two.png")
+    assert (tmp_path / "two.png").stat().st_size > 0
 
 
 def test_plot_and_cli_summary(agents, tmp_path, capsys):
