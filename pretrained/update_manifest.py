@@ -23,9 +23,11 @@ def entry(name: str, source: dict) -> dict:
     result = {**source, "files": {str(p.relative_to(HERE)): file_sha256(p) for p in files}}
     if source["kind"] == "agent":
         evaluation = json.loads((path / "eval.json").read_text())
-        keys = ("episodes", "mean", "std", "min", "max", "seed", "deterministic")
+        keys = ("episodes", "mean", "std", "min", "max", "seed", "deterministic", "max_episode_steps")
         result["score"] = {key: evaluation.get(key) for key in keys}
         result["score"]["seed"] = evaluation["seeds"][0]
+        if "cpu" in evaluation:  # recorded since 26a384d: the kind of CPU whose runs replay these returns exactly
+            result["score"]["cpu"] = evaluation["cpu"]
     return result
 
 

@@ -410,7 +410,7 @@ def _register_dream(parser: argparse.ArgumentParser) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.evaluate import evaluate_folder
+    from sb3_worldmodel.evaluate import compare_with_record, evaluate_folder
 
     with _one_line_warnings("evaluate"):
         result, path = evaluate_folder(
@@ -428,6 +428,8 @@ def _evaluate(args: argparse.Namespace) -> None:
             progress_bar=not args.no_progress,
         )
     print(f"{args.agent_dir} ({result.extra['algo']}, {result.extra['obs']}, {args.which}): {result.summary()}")
+    if (record := compare_with_record(args.agent_dir, result)) is not None:
+        print(record)
     print(f"wrote {path}")
     for video in result.extra.get("videos", []):
         print(f"wrote {video}")

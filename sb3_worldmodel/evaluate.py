@@ -30,10 +30,12 @@ from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent, read_agen
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import (
+    PRETRAINED_PREFIX,
     atomic_write,
     check_output_dir,
     check_output_file,
     file_sha256,
+    pretrained_dir,
     resolve_path,
     write_json,
 )
@@ -282,6 +284,42 @@ def evaluate_folder(
     write_json(out_path, result.to_dict())
     progress.path.unlink(missing_ok=True)
     return result, out_path
+
+
+def compare_with_record(agent_dir: str | os.PathLike, result: EvalResult) -> str | None:
+    """
+    For ``pretrained:NAME``: a line setting ``result`` beside the score ``pretrained/manifest.json`` records for
+    it, and whether it is the same (the same episodes on the same kind of CPU must give the same returns; on
+    another kind, or one the record does not name, they drift apart, see pretrained/README.md). None for any other
+    folder, or a shipped model the manifest does not score.
+    """
+    text = os.fspath(agent_dir)
+    manifest = pretrained_dir() / "manifest.json"
+    if not text.startswith(PRETRAINED_PREFIX) or not manifest.is_file():
+        return None
+    score = json.loads(manifest.read_text()).get(text[len(PRETRAINED_PREFIX) :], {}).get("score")
+    if not score:
+        return None
+    cpu = score.get("cpu")
+    where = f"on {cpu['model']} ({cpu['capability']})" if cpu else "on a CPU it does not name"
+    line = (
+        f"recorded in {manifest}: {score['mean']:.1f} ± {score['std']:.1f} over {score['episodes']} episodes "
+        f"from seed {score['seed']} {where}: "
+    )
+    episodes = (len(result.seeds), result.seeds[0], result.deterministic, result.extra.get("max_episode_steps"))
+    recorded = (score["episodes"], score["seed"], score["deterministic"], score.get("max_episode_steps"))
+    same_episodes = episodes == recorded
+    if not same_episodes:
+        return line + "other episodes than these, not comparable"
+    if abs(result.mean - score["mean"]) <= 1e-6 and abs(result.std - score["std"]) <= 1e-6:
+        return line + "the same"
+    here = cpu_fingerprint()
+    if cpu == here:
+        return line + f"differs by {result.mean - score['mean']:+.1f} on the same kind of CPU"
+    return line + (
+        f"differs by {result.mean - score['mean']:+.1f}; this is {here['model']} ({here['capability']}), "
+        "and on another kind of CPU the episodes drift apart"
+    )
 
 
 def progress_path(out: Path) -> Path:

@@ -12,7 +12,8 @@ import pytest
 from sb3_worldmodel import cli
 from sb3_worldmodel.agents import AgentSpec, EpisodeRunner, load_agent, train_agent
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.evaluate import evaluate_agent, evaluate_folder
+from sb3_worldmodel.evaluate import compare_with_record, evaluate_agent, evaluate_folder
+from sb3_worldmodel.files import PRETRAINED_ENV
 from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.models.world_model import init_world_model
 
@@ -90,6 +91,36 @@ def test_evaluate_folder_writes_where_asked(cmaes_dir, tmp_path):
     assert path == tmp_path / "r.json" and written["returns"] == result.returns
     # the CPU that scored it, since episodes replay exactly only on the same kind
     assert written["cpu"] == cpu_fingerprint() and written["cpu"]["capability"] and written["cpu"]["model"]
+
+
+def test_evaluating_a_shipped_agent_sets_it_beside_its_recorded_score(cmaes_dir, tmp_path, monkeypatch, capsys):
+    shipped = tmp_path / "pretrained"
+    shutil.copytree(cmaes_dir.parent, shipped)
+    monkeypatch.setenv(PRETRAINED_ENV, str(shipped))
+    argv = ["evaluate", "pretrained:agent", "--episodes", "2", "--seed", "5", "--workers", "0", "--max-steps", "20"]
+    cli.main(argv)
+    assert "recorded" not in capsys.readouterr().out  # no manifest: nothing to compare with
+    written = json.loads((shipped / "agent" / "eval.json").read_text())
+    keys = ("mean", "std", "min", "max", "deterministic", "max_episode_steps", "cpu")
+    score = {"episodes": 2, "seed": 5, **{key: written[key] for key in keys}}
+    (shipped / "manifest.json").write_text(json.dumps({"agent": {"kind": "agent", "score": score}}))
+    cli.main(argv)
+    out = capsys.readouterr().out
+    assert f"{score['mean']:.1f} ± {score['std']:.1f} over 2 episodes from seed 5 on " in out
+    assert out.splitlines()[1].endswith(": the same")
+
+    result = evaluate_agent("pretrained:agent", episodes=2, seed=5, workers=0, max_episode_steps=20)
+
+    def compared(**changes) -> str:
+        (shipped / "manifest.json").write_text(json.dumps({"agent": {"kind": "agent", "score": {**score, **changes}}}))
+        return compare_with_record("pretrained:agent", result)
+
+    assert compared(mean=score["mean"] - 1).endswith("differs by +1.0 on the same kind of CPU")
+    assert "another kind of CPU" in compared(mean=score["mean"] - 1, cpu={"model": "other", "capability": "AVX512"})
+    assert "on a CPU it does not name" in compared(mean=score["mean"] - 1, cpu=None)
+    assert compared(seed=6).endswith("other episodes than these, not comparable")
+    assert compared(max_episode_steps=None).endswith("not comparable")
+    assert compare_with_record(cmaes_dir, result) is None  # a folder, not a shipped name
 
 
 def _cli_error(argv, capsys) -> str:
