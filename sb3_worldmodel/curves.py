@@ -114,7 +114,7 @@ def plot_learning_curves(
                 )
         if threshold is not None:
             ax.axhline(threshold, color="gray", linestyle="--", linewidth=1)
-        ax.set(xlabel=unit, ylabel="mean return", title=f"Learning curves ({unit})")
+        ax.set(xlabel=unit, ylabel="mean return", title=f"Learning curves against {unit}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
