@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -892,6 +893,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     except UserError as exc:
         print(f"sb3-wm {args.command}: error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except BrokenPipeError:  # whoever read the output has gone (`| head`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        sys.exit(128 + signal.SIGPIPE)
     except OSError as exc:  # a file system refusal the checks before the work could not foresee (disk full, ...)
         where = f"'{exc.filename}': " if exc.filename else ""
         print(f"sb3-wm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
+import subprocess
+import sys
 
 import pytest
 
@@ -67,3 +71,14 @@ def test_plot_and_cli_summary(agents, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["curves", str(tmp_path)])
     assert exit_info.value.code == 2
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(agents):
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # as `sb3-wm curves ... | head -1` once head has its line
+    try:
+        command = [sys.executable, "-m", "sb3_worldmodel.cli", "curves", str(agents / "ppo")]
+        done = subprocess.run(command, stdout=write_end, stderr=subprocess.PIPE, timeout=120)
+    finally:
+        os.close(write_end)
+    assert done.returncode == 128 + signal.SIGPIPE and done.stderr == b""
