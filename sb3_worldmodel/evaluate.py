@@ -297,19 +297,21 @@ def compare_with_record(agent_dir: str | os.PathLike, result: EvalResult) -> str
     manifest = pretrained_dir() / "manifest.json"
     if not text.startswith(PRETRAINED_PREFIX) or not manifest.is_file():
         return None
-    score = json.loads(manifest.read_text()).get(text[len(PRETRAINED_PREFIX) :], {}).get("score")
-    if not score:
-        return None
-    cpu = score.get("cpu")
-    where = f"on {cpu['model']} ({cpu['capability']})" if cpu else "on a CPU it does not name"
-    line = (
-        f"recorded in {manifest}: {score['mean']:.1f} ± {score['std']:.1f} over {score['episodes']} episodes "
-        f"from seed {score['seed']} {where}: "
-    )
+    try:  # after the evaluation, whose results are written: a bad record is reported, not raised
+        score = json.loads(manifest.read_text()).get(text[len(PRETRAINED_PREFIX) :], {}).get("score")
+        if not score:
+            return None
+        cpu = score.get("cpu")
+        where = f"on {cpu['model']} ({cpu['capability']})" if cpu else "on a CPU it does not name"
+        line = (
+            f"recorded in {manifest}: {score['mean']:.1f} ± {score['std']:.1f} over {score['episodes']} episodes "
+            f"from seed {score['seed']} {where}: "
+        )
+        recorded = (score["episodes"], score["seed"], score["deterministic"], score.get("max_episode_steps"))
+    except (OSError, ValueError, AttributeError, KeyError, TypeError) as exc:
+        return f"'{manifest}': no readable score to compare with ({type(exc).__name__}: {exc})"
     episodes = (len(result.seeds), result.seeds[0], result.deterministic, result.extra.get("max_episode_steps"))
-    recorded = (score["episodes"], score["seed"], score["deterministic"], score.get("max_episode_steps"))
-    same_episodes = episodes == recorded
-    if not same_episodes:
+    if episodes != recorded:
         return line + "other episodes than these, not comparable"
     if abs(result.mean - score["mean"]) <= 1e-6 and abs(result.std - score["std"]) <= 1e-6:
         return line + "the same"

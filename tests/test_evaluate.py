@@ -121,6 +121,9 @@ def test_evaluating_a_shipped_agent_sets_it_beside_its_recorded_score(cmaes_dir,
     assert compared(seed=6).endswith("other episodes than these, not comparable")
     assert compared(max_episode_steps=None).endswith("not comparable")
     assert compare_with_record(cmaes_dir, result) is None  # a folder, not a shipped name
+    for bad in ("{not json", json.dumps({"agent": {"score": {"mean": 1.0}}})):  # cut short; a score lacking keys
+        (shipped / "manifest.json").write_text(bad)
+        assert compare_with_record("pretrained:agent", result).startswith(f"'{shipped / 'manifest.json'}': no readable")
 
 
 def _cli_error(argv, capsys) -> str:
