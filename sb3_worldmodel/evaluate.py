@@ -77,9 +77,9 @@ class EvalResult:
 
     def summary(self) -> str:
         """``mean ± std (min, max, N episodes)``."""
-        return (
-            f"{self.mean:.1f} ± {self.std:.1f} (min {self.min:.1f}, max {self.max:.1f}, {len(self.returns)} episodes)"
-        )
+        n = len(self.returns)
+        episodes = f"{n} episode" if n == 1 else f"{n} episodes"
+        return f"{self.mean:.1f} ± {self.std:.1f} (min {self.min:.1f}, max {self.max:.1f}, {episodes})"
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -12,7 +12,7 @@ import pytest
 from sb3_worldmodel import cli
 from sb3_worldmodel.agents import AgentSpec, EpisodeRunner, load_agent, train_agent
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.evaluate import compare_with_record, evaluate_agent, evaluate_folder
+from sb3_worldmodel.evaluate import EvalResult, compare_with_record, evaluate_agent, evaluate_folder
 from sb3_worldmodel.files import PRETRAINED_ENV
 from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.models.world_model import init_world_model
@@ -175,3 +175,10 @@ def test_moved_run_folder_and_changed_world_model(cmaes_dir, tmp_path, capsys):
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(warnings) == 1
     assert warnings[0].startswith("sb3-wm evaluate: warning: world model") and "changed since agent" in warnings[0]
+
+
+def test_summary_counts_one_episode_in_the_singular() -> None:
+    one = EvalResult(seeds=[7], returns=[812.5], lengths=[1000])
+    two = EvalResult(seeds=[7, 8], returns=[800.0, 900.0], lengths=[1000, 1000])
+    assert one.summary() == "812.5 ± 0.0 (min 812.5, max 812.5, 1 episode)"
+    assert two.summary() == "850.0 ± 50.0 (min 800.0, max 900.0, 2 episodes)"
