@@ -558,7 +558,7 @@ def test_tqc_tuned_is_sac_tuned_with_distributional_critics():
 
 def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():
     tuned, repeat2 = load_config("sac", "sac_tuned"), load_config("sac", "sac_repeat2")
-    assert repeat2 == dataclasses.replace(tuned, action_repeat=2, timesteps=50_000), "drifted from sac_tuned"
+    assert repeat2 == dataclasses.replace(tuned, action_repeat=2, timesteps=100_000), "drifted from sac_tuned"
 
 
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):

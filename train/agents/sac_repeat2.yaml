@@ -2,7 +2,7 @@
 # RL Baselines3 Zoo's frame skip for CarRacing. Not in the paper; docs/results.md gives what it measured.
 algo: sac
 
-timesteps: 50000           # decisions (SB3's steps): 100,000 frames
+timesteps: 100000          # decisions (SB3's steps): 200,000 frames (at 50,000 the three seeds averaged 634.4)
 n_envs: 8
 vec_env: subproc
 learning_rate: 7.3e-4      # RL Baselines3 Zoo's SAC/TQC rate for continuous control
