@@ -350,6 +350,32 @@ def test_ppo_target_kl_cuts_an_updates_epochs(wm_path, tmp_path):
         PPOConfig(target_kl=0.0)
 
 
+def test_ppo_squash_output_keeps_its_mean_actions_inside_the_box(wm_path, tmp_path):
+    config = {**SB3_TEST_CONFIG, "n_steps": 20, "batch_size": 10, "use_sde": True}
+    for squash in (False, True):
+        out = tmp_path / str(squash)
+        train_agent(
+            "ppo",
+            out,
+            wm_path,
+            config={**config, "squash_output": squash, "action_map": "clip_brake"},
+            timesteps=40,
+            device="cpu",
+            progress_bar=False,
+        )
+        agent = load_agent(out, which="last")
+        assert agent.policy.policy.squash_output == squash
+        observations = np.random.default_rng(0).normal(0.0, 1000.0, (64, 288)).astype(np.float32)
+        with torch.no_grad():
+            means = agent.policy.policy._predict(torch.as_tensor(observations), deterministic=True).numpy()
+        # tanh bounds the mean; unsquashed, the box only clips it (large inputs push it out at initialisation)
+        assert (np.abs(means) <= 1.0).all() if squash else (np.abs(means) > 1.0).any()
+        actions, _ = agent.predict(observations)
+        assert (np.abs(actions) <= 1.0).all()
+    with pytest.raises(UserError, match="squash_output: needs use_sde"):
+        PPOConfig(squash_output=True)
+
+
 @pytest.mark.parametrize(("algo", "pixels"), [("ppo", False), ("ddpg", False), ("sac", False), ("ppo", True)])
 def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_path, monkeypatch):
     import cloudpickle

@@ -59,6 +59,10 @@ class PPOConfig(SB3AgentConfig):
     """Generalised state-dependent exploration (gSDE) instead of independent Gaussian noise."""
     sde_sample_freq: int = -1
     """With gSDE: resample the exploration matrix every this many steps (-1: once per rollout)."""
+    squash_output: bool = False
+    """With gSDE: squash actions with tanh and rescale them to the action box (SB3's squash_output), so that the
+    mean action stays inside it; False: clip what falls outside, where the mean can drift far out (docs/results.md).
+    Pair it with ``action_map: clip_brake``, whose box is [-1, 1]^3, so that tanh's centre is no brake."""
     target_kl: Positive[float] | None = None
     """Stop an update's epochs at the first minibatch whose approximate KL divergence from the rollout's policy
     passes 1.5 x this (SB3's target_kl; None: always all n_epochs)."""
@@ -67,6 +71,8 @@ class PPOConfig(SB3AgentConfig):
         super().__post_init__()
         if self.batch_size < 2:
             raise UserError(f"config batch_size: PPO needs at least 2 (advantage normalisation), got {self.batch_size}")
+        if self.squash_output and not self.use_sde:
+            raise UserError("config squash_output: needs use_sde: true (SB3 squashes only gSDE's actions)")
 
 
 @dataclass
@@ -170,6 +176,7 @@ def ppo_kwargs(config: PPOConfig, env: Any, pixels: bool) -> dict[str, Any]:
         net_arch={"pi": list(config.pi_arch), "vf": list(config.vf_arch)},
         share_features_extractor=config.share_features_extractor,
         log_std_init=config.log_std_init,
+        squash_output=config.squash_output,
     )
     return {
         "policy": "CnnPolicy" if pixels else "MlpPolicy",
