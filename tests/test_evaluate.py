@@ -63,6 +63,34 @@ def test_parallel_equals_serial(ppo_dir):
     assert stochastic.tolist() == serial_stochastic.returns
 
 
+def test_sampled_gsde_episodes_depend_on_the_seed_alone(wm_path, tmp_path):
+    import torch
+
+    from sb3_worldmodel.agents.episodes import run_episode
+
+    out = tmp_path / "gsde"
+    config = {"max_episode_steps": 20, "eval_episodes": 1, "eval_every": 40, "vec_env": "dummy", "n_envs": 2}
+    train_agent("ppo", out, wm_path, config={**config, "use_sde": True}, timesteps=40, device="cpu", progress_bar=False)
+
+    def sampled_actions(torch_seed_before_loading: int, episode_seed: int) -> list[np.ndarray]:
+        torch.manual_seed(torch_seed_before_loading)  # another history of torch's generator before the load
+        agent = load_agent(out)
+        actions = []
+        run_episode(
+            agent,
+            agent.make_env(max_episode_steps=STEPS),
+            episode_seed,
+            False,
+            on_step=lambda step: actions.append(step.action),
+        )
+        return actions
+
+    # SB3 draws gSDE's exploration matrix as it builds the policy, from the seed saved in the model file, so a
+    # sampled episode is a function of (policy, seed) whatever torch's generator did before the load
+    assert np.array_equal(sampled_actions(1, 5), sampled_actions(2, 5))
+    assert not np.array_equal(sampled_actions(1, 5), sampled_actions(1, 6))
+
+
 def test_cli_writes_json_and_video(cmaes_dir, tmp_path, capsys):
     videos = tmp_path / "videos"
     cli.main(
