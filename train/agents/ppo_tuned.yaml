@@ -22,7 +22,7 @@ max_grad_norm: 0.5
 
 use_sde: true              # gSDE: exploration noise that depends on the state, smooth within a rollout
 sde_sample_freq: 4         # new exploration matrix every 4 steps
-log_std_init: -2.0         # gSDE's small initial noise
+log_std_init: -2.0         # gSDE's small initial noise; -3.0 on seed 2 alone: 905.2 against 609.2 (results.md)
 squash_output: false       # true (tanh, with action_map: clip_brake) on seed 2: 319.4 against 609.2 (results.md)
 
 normalize_reward: false    # no VecNormalize on the rewards: seed 0 checked 317 at 100k steps with it, 795 without (results.md)
