@@ -368,7 +368,7 @@ def test_ppo_squash_output_keeps_its_mean_actions_inside_the_box(wm_path, tmp_pa
         observations = np.random.default_rng(0).normal(0.0, 1000.0, (64, 288)).astype(np.float32)
         with torch.no_grad():
             means = agent.policy.policy._predict(torch.as_tensor(observations), deterministic=True).numpy()
-        # tanh bounds the mean; unsquashed, the box only clips it (large inputs push it out at initialisation)
+        # tanh bounds the mean; unsquashed, the box only clips it (large inputs push it out after 40 steps of training)
         assert (np.abs(means) <= 1.0).all() if squash else (np.abs(means) > 1.0).any()
         actions, _ = agent.predict(observations)
         assert (np.abs(actions) <= 1.0).all()
