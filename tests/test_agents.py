@@ -497,13 +497,18 @@ def test_training_input_errors(wm_path, tmp_path):
         train_agent("ppo", tmp_path / "full", wm_path, config=SB3_TEST_CONFIG)
 
 
-@pytest.mark.parametrize(("algo", "use_sde"), [("sac", False), ("tqc", True)])
-def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, use_sde, wm_path, tmp_path):
+@pytest.mark.parametrize(("algo", "use_sde", "target_entropy"), [("sac", False, -6.0), ("tqc", True, None)])
+def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, use_sde, target_entropy, wm_path, tmp_path):
     from sb3_worldmodel.agents import WorldModelExtractor
+    from sb3_worldmodel.agents.registry import SB3_ALGORITHMS
 
     out = tmp_path / algo
     config = {**SB3_TEST_CONFIG, "learning_starts": 50, "batch_size": 16, "buffer_size": 1000, "use_sde": use_sde}
+    config["target_entropy"] = target_entropy
     train_agent(algo, out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+    # None is SB3's "auto": minus CarRacing's 3 action dimensions
+    trained = SB3_ALGORITHMS[algo].sb3_class.load(out / "model.zip", device="cpu")
+    assert float(trained.target_entropy) == (-3.0 if target_entropy is None else target_entropy)
     agent = load_agent(out, which="last")  # acting objects rebuilt from the config: gSDE's actor has other layers
     assert type(agent.policy).__name__ == algo.upper() and agent.policy.policy.actor.use_sde == use_sde
     extractor = agent.policy.policy.actor.features_extractor
@@ -514,6 +519,8 @@ def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, use_sde
     assert len(result.returns) == 2 and all(length == 50 for length in result.lengths)
     with pytest.raises(UserError, match="ent_coef must be"):
         load_config(algo, {"ent_coef": "lots"})
+    with pytest.raises(UserError, match="target_entropy: needs a learnt ent_coef"):
+        load_config(algo, {"ent_coef": "0.1", "target_entropy": -6.0})
 
 
 def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):

@@ -251,6 +251,8 @@ class OffPolicyConfig(SB3AgentConfig):
     """Gradient steps per update; -1: one per transition collected."""
     ent_coef: str = "auto"
     """Entropy coefficient: "auto" (learnt, SB3's default), "auto_0.1" (learnt from 0.1) or a number."""
+    target_entropy: float | None = None
+    """With a learnt ``ent_coef``: the policy entropy it steers to; None: SB3's "auto", minus the action dims (-3)."""
     qf_arch: list[Positive[int]] = field(default_factory=lambda: [256, 256])
     """Critic hidden layers after the features layer."""
     use_sde: bool = False
@@ -268,6 +270,8 @@ class OffPolicyConfig(SB3AgentConfig):
                 float(self.ent_coef)
             except ValueError:
                 raise UserError(f"ent_coef must be 'auto', 'auto_X' or a number, got {self.ent_coef!r}") from None
+            if self.target_entropy is not None:
+                raise UserError(f"target_entropy: needs a learnt ent_coef ('auto' or 'auto_X'), got {self.ent_coef!r}")
 
 
 @dataclass
@@ -291,6 +295,7 @@ def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[s
         "policy": "CnnPolicy" if pixels else "MlpPolicy",
         **_replay_kwargs(config),
         "ent_coef": ent_coef,
+        "target_entropy": "auto" if config.target_entropy is None else config.target_entropy,
         "use_sde": config.use_sde,
         "sde_sample_freq": config.sde_sample_freq,
         "policy_kwargs": policy_kwargs,
