@@ -3,8 +3,8 @@
 # on 8 envs. Every lever below is a documented setting of PPOConfig; docs/results.md lists what each one measured.
 algo: ppo
 
-timesteps: 300000          # the learning rate falls linearly to 0 here; 3 runs: 801.5 mean over 100 episodes (150000: 658.6;
-                           # 500000 on seed 2 alone: 750.3 against its 609.2)
+timesteps: 300000          # the learning rate falls linearly to 0 here; 3 runs: 879.3 mean over 100 episodes (at
+                           # log_std_init -2.0: 801.5, and 658.6 at 150000; 500000 on seed 2 alone: 750.3 against 609.2)
 n_envs: 8                  # 4 on seed 1: 276.0 on 30 tracks at 100k against 371.2 (results.md)
 n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
 batch_size: 128            # 256 over 3 seeds at 150k: 650.1 mean over 100 episodes against 658.6 (results.md)
@@ -22,7 +22,7 @@ max_grad_norm: 0.5
 
 use_sde: true              # gSDE: exploration noise that depends on the state, smooth within a rollout
 sde_sample_freq: 4         # new exploration matrix every 4 steps
-log_std_init: -2.0         # gSDE's small initial noise; -3.0 on seed 2 alone: 905.2 against 609.2 (results.md)
+log_std_init: -3.0         # gSDE's small initial noise (std 0.05): 3 runs 839.4, 893.4, 905.2; at -2.0 896.2, 899.2, 609.2
 squash_output: false       # true (tanh, with action_map: clip_brake) on seed 2: 319.4 against 609.2 (results.md)
 
 normalize_reward: false    # no VecNormalize on the rewards: seed 0 checked 317 at 100k steps with it, 795 without (results.md)
