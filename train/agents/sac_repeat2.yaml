@@ -14,6 +14,7 @@ gamma: 0.99                # per decision: about 0.995 per frame
 train_freq: 1              # an update every step of the 8 envs ...
 gradient_steps: 2          # ... of 2 gradient steps: one per 4 transitions (the CPU budget)
 ent_coef: auto
+target_entropy: null       # SB3's auto (-3); -6.0 on seed 0: 633.4 against 634.7 over 100 episodes (results.md)
 use_sde: false
 action_repeat: 2           # part of the agent: selection, evaluate, play and collect repeat too
 
