@@ -14,7 +14,7 @@ gamma: 0.99                # per decision: about 0.995 per frame
 train_freq: 1              # an update every step of the 8 envs ...
 gradient_steps: 2          # ... of 2 gradient steps: one per 4 transitions (the CPU budget)
 ent_coef: auto
-target_entropy: null       # SB3's auto (-3); -6.0 on seed 0: 633.4 against 634.7 over 100 episodes (results.md)
+target_entropy: null       # SB3's auto (-3); -6.0 on seeds 0 and 2: 633.4 and 731.6 against 634.7 and 691.7
 use_sde: false
 action_repeat: 2           # part of the agent: selection, evaluate, play and collect repeat too
 
