@@ -479,13 +479,27 @@ def _register_evaluate(parser: argparse.ArgumentParser) -> None:
 
 
 def _play(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.play import play
+    from sb3_worldmodel.play import STANDSTILL_SPEED, play
 
     with _one_line_warnings("play"):
-        result = play(args.agent_dir, args.video, seed=args.seed, which=args.which, max_episode_steps=args.max_steps)
+        result = play(
+            args.agent_dir,
+            args.video,
+            seed=args.seed,
+            which=args.which,
+            max_episode_steps=args.max_steps,
+            trace=args.trace,
+        )
     print(f"{args.agent_dir} on seed {result.seed}: return {result.episode_return:.1f} in {result.length} steps")
     if result.video is not None:
         print(f"wrote {result.video} ({result.frames} frames)")
+    if result.trace is not None:
+        print(f"wrote {result.trace} ({result.length} frames)")
+        if result.standstill is None:
+            print("the car never stood still")
+        else:
+            first, frames = result.standstill
+            print(f"longest standstill: {frames} frames from frame {first} (speed below {STANDSTILL_SPEED:g})")
 
 
 @_command(
@@ -501,7 +515,15 @@ def _register_play(parser: argparse.ArgumentParser) -> None:
         "agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME"
     )
     parser.add_argument(
-        "--video", metavar="FILE", help="write FILE.mp4 or FILE.gif; None: show the episode in a window"
+        "--video",
+        metavar="FILE",
+        help="write FILE.mp4 or FILE.gif; None: show the episode in a window (none with --trace alone)",
+    )
+    parser.add_argument(
+        "--trace",
+        metavar="FILE",
+        help="also write the episode frame by frame to FILE.csv (speed, CarRacing's action, tiles visited) and "
+        "print its longest standstill; None: no trace",
     )
     parser.add_argument(
         "--seed",

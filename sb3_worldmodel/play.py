@@ -3,13 +3,17 @@
 makes of it. Panels: the real frame, the VAE's reconstruction of it, and the MDN-RNN's prediction of the next
 frame (the mean of its most likely mixture component, decoded); pixel agents show the real frame and their
 grayscale input. A bar on top shows the running score and the actions.
+
+With ``trace`` the episode is also written frame by frame to a CSV file (the car's speed, the action CarRacing
+received, the tiles visited), and the longest standstill is reported: the way to see why a track scored low.
 """
 
 from __future__ import annotations
 
+import csv
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +26,15 @@ from sb3_worldmodel.agents.episodes import Step, like_a_worker, run_episode
 from sb3_worldmodel.agents.folder import EVAL_SEED, OBS_WORLD_MODEL, Agent, load_agent
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, check_output_file
 
 PANEL = 192
 """Side of each panel in pixels."""
 BAR = 34
 """Height of the score and action bar."""
 VIDEO_SUFFIXES = (".mp4", ".gif")
+STANDSTILL_SPEED = 1.0
+"""A car slower than this (CarRacing's speed, the norm of the hull's velocity) stands still."""
 
 
 class _LastFrames(gym.Wrapper):
@@ -47,6 +53,87 @@ class _LastFrames(gym.Wrapper):
         self.previous = self.frame
         self.frame, *rest = self.env.step(action)
         return (self.frame, *rest)
+
+
+@dataclass(frozen=True)
+class TraceRow:
+    """One env frame of a played episode, as ``--trace`` writes it."""
+
+    frame: int
+    """Env frames so far, this one included."""
+    reward: float
+    """CarRacing's reward for this frame."""
+    episode_return: float
+    """The return so far."""
+    speed: float
+    """The car's speed after the frame (the norm of the hull's velocity; CarRacing's speed bar)."""
+    steer: float
+    """The action CarRacing received (after the agent's action map; each frame of an action repeat)."""
+    gas: float
+    brake: float
+    tiles: int
+    """Track tiles visited so far."""
+    track_tiles: int
+    """Tiles of the whole track."""
+
+
+class _Trace(gym.Wrapper):
+    """Appends a :class:`TraceRow` to ``rows`` for every frame of the CarRacing env it wraps."""
+
+    def __init__(self, env: gym.Env, rows: list[TraceRow]) -> None:
+        super().__init__(env)
+        self.rows = rows
+        self.episode_return = 0.0
+
+    def reset(self, **kwargs):
+        self.rows.clear()
+        self.episode_return = 0.0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        self.episode_return += float(reward)
+        car_racing = self.env.unwrapped
+        steer, gas, brake = (float(a) for a in np.ravel(action)[:3])
+        self.rows.append(
+            TraceRow(
+                len(self.rows) + 1,
+                float(reward),
+                self.episode_return,
+                float(np.linalg.norm(car_racing.car.hull.linearVelocity)),
+                steer,
+                gas,
+                brake,
+                int(car_racing.tile_visited_count),
+                len(car_racing.track),
+            )
+        )
+        return observation, reward, terminated, truncated, info
+
+
+def longest_standstill(rows: list[TraceRow]) -> tuple[int, int] | None:
+    """(first frame, frames) of the longest run of frames below :data:`STANDSTILL_SPEED`, or None if none."""
+    best, start = None, None
+    for i, row in enumerate([*rows, None]):
+        if row is not None and row.speed < STANDSTILL_SPEED:
+            start = i if start is None else start
+            continue
+        if start is not None and (best is None or i - start > best[1]):
+            best = (rows[start].frame, i - start)
+        start = None
+    return best
+
+
+def write_trace(path: str | os.PathLike, rows: list[TraceRow]) -> None:
+    """``rows`` as a CSV file with a header of :class:`TraceRow`'s field names, written atomically."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(field.name for field in fields(TraceRow))
+            writer.writerows(astuple(row) for row in rows)
+
+    atomic_write(path, write)
 
 
 def _panel(image: np.ndarray, title: str) -> np.ndarray:
@@ -110,6 +197,11 @@ class PlayResult:
     length: int
     video: Path | None
     frames: int
+    """Pictures shown or written."""
+    trace: Path | None = None
+    """The CSV file written with ``trace``."""
+    standstill: tuple[int, int] | None = None
+    """With ``trace``: (first frame, frames) of the longest standstill, None if the car never stood still."""
 
 
 def play_episode(
@@ -118,13 +210,16 @@ def play_episode(
     on_frame: Callable[[np.ndarray], None] | None = None,
     max_episode_steps: int | None = None,
     deterministic: bool = True,
+    trace: list[TraceRow] | None = None,
 ) -> tuple[float, int]:
     """
     Play one episode of ``agent`` from ``reset(seed=seed)``, calling ``on_frame`` with each side-by-side picture.
 
+    :param trace: filled with a :class:`TraceRow` per env frame
     :return: (return, length), the same as an evaluation episode on that seed
     """
-    recorder = _LastFrames(make_raw_env(agent.info.get("fast_env", True), None, max_episode_steps))
+    raw = make_raw_env(agent.info.get("fast_env", True), None, max_episode_steps)
+    recorder = _LastFrames(raw if trace is None else _Trace(raw, trace))
     env = agent.wrap_env(recorder)
     renderer = PanelRenderer(agent)
 
@@ -199,25 +294,50 @@ def play(
     which: str = "best",
     max_episode_steps: int | None = None,
     fps: int = 50,
+    trace: str | os.PathLike | None = None,
 ) -> PlayResult:
     """
-    ``sb3-wm play``: one episode as a side-by-side video file (.mp4 or .gif), or in a window without ``video``.
+    ``sb3-wm play``: one episode as a side-by-side video file (.mp4 or .gif), or in a window without ``video``
+    or ``trace``.
 
     :param agent: an agent folder (or ``Agent``)
-    :param video: the file to write; None: show the episode in a window (needs a display)
+    :param video: the file to write; None: show the episode in a window (needs a display), unless ``trace``
     :param seed: the episode's seed (default: the first evaluation seed)
     :param which: "best" or "last" model of the folder
     :param max_episode_steps: cut the episode after this many steps (None: CarRacing's 1000)
     :param fps: frames per second of the video (CarRacing runs at 50)
+    :param trace: also write the episode frame by frame to this .csv file (:class:`TraceRow`'s columns)
     :raises UserError: a bad agent folder, video suffix or output path, or no display for a window
     """
     if not isinstance(agent, Agent):
         agent = load_agent(agent, which)
     if seed < 0:
         raise UserError(f"--seed must be >= 0, got {seed}")
+    trace_path = None if trace is None else _check_trace_path(trace)
+    rows: list[TraceRow] | None = None if trace is None else []
     if video is None:
-        return _play_in_window(agent, seed, max_episode_steps, fps)
-    path = Path(video)
+        if trace is None:
+            return _play_in_window(agent, seed, max_episode_steps, fps)
+        episode_return, length = play_episode(agent, seed, None, max_episode_steps, trace=rows)
+        result = PlayResult(seed, episode_return, length, None, 0)
+    else:
+        result = _play_to_file(agent, Path(video), seed, max_episode_steps, fps, rows)
+    if trace_path is not None:
+        write_trace(trace_path, rows)
+        result.trace, result.standstill = trace_path, longest_standstill(rows)
+    return result
+
+
+def _check_trace_path(trace: str | os.PathLike) -> Path:
+    path = Path(trace)
+    if path.suffix.lower() != ".csv":
+        raise UserError(f"--trace '{path}': give a .csv file name")
+    return check_output_file(path, f"--trace '{path}'")
+
+
+def _play_to_file(
+    agent: Agent, path: Path, seed: int, max_episode_steps: int | None, fps: int, rows: list[TraceRow] | None
+) -> PlayResult:
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise UserError(f"--video '{path}': give a .mp4 or .gif file name")
     if path.is_dir():
@@ -227,7 +347,7 @@ def play(
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = VideoFile(path, fps)
     try:
-        episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps)
+        episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps, trace=rows)
     except BaseException:
         writer.discard()
         raise

@@ -1,6 +1,9 @@
-"""`sb3-wm play`: the side-by-side episode video is the evaluation episode of that seed, as mp4 or GIF."""
+"""`sb3-wm play`: the side-by-side episode video is the evaluation episode of that seed, as mp4 or GIF; the
+trace is that episode frame by frame."""
 
 from __future__ import annotations
+
+import csv
 
 import cv2
 import numpy as np
@@ -13,7 +16,7 @@ from sb3_worldmodel.cli import main
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
 from sb3_worldmodel.files import write_json
-from sb3_worldmodel.play import BAR, PANEL, play
+from sb3_worldmodel.play import BAR, PANEL, TraceRow, longest_standstill, play
 
 STEPS = 40
 
@@ -65,3 +68,53 @@ def test_bad_video_paths_are_one_line_errors(controller_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["play", str(tmp_path / "nowhere"), "--video", str(tmp_path / "x.mp4")])
     assert "no such folder" in capsys.readouterr().err
+
+
+def test_trace_is_the_evaluation_episode_frame_by_frame(controller_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)  # a trace alone plays without a window
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    result = play(controller_dir, trace=tmp_path / "trace.csv", seed=1_000_003, max_episode_steps=STEPS)
+    evaluation = evaluate_agent(controller_dir, seeds=[1_000_003], workers=0, max_episode_steps=STEPS)
+    assert result.video is None and result.episode_return == pytest.approx(evaluation.returns[0], abs=1e-9)
+    with open(result.trace, newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert [int(row["frame"]) for row in rows] == list(range(1, STEPS + 1))
+    assert float(rows[-1]["episode_return"]) == pytest.approx(result.episode_return)
+    assert sum(float(row["reward"]) for row in rows) == pytest.approx(result.episode_return)
+    assert all(0.0 <= float(row["gas"]) <= 1.0 and 0.0 <= float(row["brake"]) <= 1.0 for row in rows)
+    tiles = [int(row["tiles"]) for row in rows]
+    assert tiles == sorted(tiles) and int(rows[0]["track_tiles"]) > tiles[-1]
+    assert max(float(row["speed"]) for row in rows) > 1.0  # the controller's gas moves the car
+
+    main(
+        [
+            "play",
+            str(controller_dir),
+            "--trace",
+            str(tmp_path / "again.csv"),
+            "--seed",
+            "1000003",
+            "--max-steps",
+            str(STEPS),
+        ]
+    )
+    out = capsys.readouterr().out
+    assert "wrote" in out and ("longest standstill" in out or "never stood still" in out)
+    assert (tmp_path / "again.csv").read_bytes() == result.trace.read_bytes()  # the same episode again
+
+
+def test_longest_standstill_is_the_longest_slow_run():
+    def rows(speeds):
+        return [TraceRow(i + 1, -0.1, -0.1 * (i + 1), v, 0.0, 0.0, 0.0, 0, 10) for i, v in enumerate(speeds)]
+
+    assert longest_standstill(rows([5.0, 0.5, 0.2, 9.0, 0.0, 0.0, 0.0])) == (5, 3)  # the run at the end counts
+    assert longest_standstill(rows([0.0, 0.0, 3.0, 0.1])) == (1, 2)
+    assert longest_standstill(rows([2.0, 3.0])) is None
+
+
+def test_bad_trace_path_is_a_one_line_error(controller_dir, tmp_path):
+    with pytest.raises(UserError, match=r"--trace .*give a \.csv file name"):
+        play(controller_dir, trace=tmp_path / "trace.txt", max_episode_steps=STEPS)
+    (tmp_path / "afile").touch()
+    with pytest.raises(UserError, match="--trace"):
+        play(controller_dir, trace=tmp_path / "afile" / "trace.csv", max_episode_steps=STEPS)
