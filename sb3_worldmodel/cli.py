@@ -522,8 +522,8 @@ def _register_play(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trace",
         metavar="FILE",
-        help="also write the episode frame by frame to FILE.csv (speed, CarRacing's action, tiles visited) and "
-        "print its longest standstill; None: no trace",
+        help="also write the episode frame by frame to FILE.csv (speed, CarRacing's action, tiles visited, wheels "
+        "on the road) and print its longest standstill; None: no trace",
     )
     parser.add_argument(
         "--seed",

@@ -5,7 +5,8 @@ frame (the mean of its most likely mixture component, decoded); pixel agents sho
 grayscale input. A bar on top shows the running score and the actions.
 
 With ``trace`` the episode is also written frame by frame to a CSV file (the car's speed, the action CarRacing
-received, the tiles visited), and the longest standstill is reported: the way to see why a track scored low.
+received, the tiles visited, the wheels on the road), and the longest standstill is reported: the way to see why
+a track scored low.
 """
 
 from __future__ import annotations
@@ -75,6 +76,8 @@ class TraceRow:
     """Track tiles visited so far."""
     track_tiles: int
     """Tiles of the whole track."""
+    wheels_on_road: int
+    """Wheels (of 4) touching a road tile after the frame: 0 when the car is on the grass."""
 
 
 class _Trace(gym.Wrapper):
@@ -106,6 +109,7 @@ class _Trace(gym.Wrapper):
                 brake,
                 int(car_racing.tile_visited_count),
                 len(car_racing.track),
+                sum(1 for wheel in car_racing.car.wheels if wheel.tiles),
             )
         )
         return observation, reward, terminated, truncated, info

@@ -85,6 +85,7 @@ def test_trace_is_the_evaluation_episode_frame_by_frame(controller_dir, tmp_path
     tiles = [int(row["tiles"]) for row in rows]
     assert tiles == sorted(tiles) and int(rows[0]["track_tiles"]) > tiles[-1]
     assert max(float(row["speed"]) for row in rows) > 1.0  # the controller's gas moves the car
+    assert int(rows[0]["wheels_on_road"]) == 4  # every track starts with the car on the road
 
     main(
         [
@@ -105,7 +106,7 @@ def test_trace_is_the_evaluation_episode_frame_by_frame(controller_dir, tmp_path
 
 def test_longest_standstill_is_the_longest_slow_run():
     def rows(speeds):
-        return [TraceRow(i + 1, -0.1, -0.1 * (i + 1), v, 0.0, 0.0, 0.0, 0, 10) for i, v in enumerate(speeds)]
+        return [TraceRow(i + 1, -0.1, -0.1 * (i + 1), v, 0.0, 0.0, 0.0, 0, 10, 4) for i, v in enumerate(speeds)]
 
     assert longest_standstill(rows([5.0, 0.5, 0.2, 9.0, 0.0, 0.0, 0.0])) == (5, 3)  # the run at the end counts
     assert longest_standstill(rows([0.0, 0.0, 3.0, 0.1])) == (1, 2)
