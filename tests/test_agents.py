@@ -497,18 +497,26 @@ def test_training_input_errors(wm_path, tmp_path):
         train_agent("ppo", tmp_path / "full", wm_path, config=SB3_TEST_CONFIG)
 
 
-@pytest.mark.parametrize(("algo", "use_sde", "target_entropy"), [("sac", False, -6.0), ("tqc", True, None)])
-def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, use_sde, target_entropy, wm_path, tmp_path):
+@pytest.mark.parametrize(
+    ("algo", "use_sde", "target_entropy", "n_steps"), [("sac", False, -6.0, 3), ("tqc", True, None, 1)]
+)
+def test_off_policy_algorithms_use_the_features_layer_and_evaluate(
+    algo, use_sde, target_entropy, n_steps, wm_path, tmp_path
+):
+    from stable_baselines3.common.buffers import NStepReplayBuffer
+
     from sb3_worldmodel.agents import WorldModelExtractor
     from sb3_worldmodel.agents.registry import SB3_ALGORITHMS
 
     out = tmp_path / algo
     config = {**SB3_TEST_CONFIG, "learning_starts": 50, "batch_size": 16, "buffer_size": 1000, "use_sde": use_sde}
-    config["target_entropy"] = target_entropy
+    config.update(target_entropy=target_entropy, n_steps=n_steps)
     train_agent(algo, out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
     # None is SB3's "auto": minus CarRacing's 3 action dimensions
     trained = SB3_ALGORITHMS[algo].sb3_class.load(out / "model.zip", device="cpu")
     assert float(trained.target_entropy) == (-3.0 if target_entropy is None else target_entropy)
+    # n-step returns are SB3's own: its NStepReplayBuffer, which hands the critics gamma^k discounts
+    assert trained.n_steps == n_steps and isinstance(trained.replay_buffer, NStepReplayBuffer) == (n_steps > 1)
     agent = load_agent(out, which="last")  # acting objects rebuilt from the config: gSDE's actor has other layers
     assert type(agent.policy).__name__ == algo.upper() and agent.policy.policy.actor.use_sde == use_sde
     extractor = agent.policy.policy.actor.features_extractor
@@ -521,6 +529,8 @@ def test_off_policy_algorithms_use_the_features_layer_and_evaluate(algo, use_sde
         load_config(algo, {"ent_coef": "lots"})
     with pytest.raises(UserError, match="target_entropy: needs a learnt ent_coef"):
         load_config(algo, {"ent_coef": "0.1", "target_entropy": -6.0})
+    with pytest.raises(UserError, match="n_steps"):
+        load_config(algo, {"n_steps": 0})
 
 
 def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):

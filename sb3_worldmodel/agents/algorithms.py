@@ -93,6 +93,8 @@ class DDPGConfig(SB3AgentConfig):
     """Update every this many steps of every env."""
     gradient_steps: int = -1
     """Gradient steps per update; -1: one per transition collected (each of the paper's 16 agents updates)."""
+    n_steps: Positive[int] = 1
+    """Steps of each n-step return the critic learns from (SB3's ``n_steps``, its ``NStepReplayBuffer``); 1: none."""
     qf_arch: list[Positive[int]] = field(default_factory=lambda: [1024, 1024])
     """Critic hidden layers after [features, action embedding]."""
     action_embed_dim: Positive[int] = 512
@@ -135,6 +137,7 @@ def _replay_kwargs(config: DDPGConfig | OffPolicyConfig) -> dict[str, Any]:
         "gamma": config.gamma,
         "train_freq": config.train_freq,
         "gradient_steps": config.gradient_steps,
+        "n_steps": config.n_steps,
     }
 
 
@@ -249,6 +252,9 @@ class OffPolicyConfig(SB3AgentConfig):
     """Update every this many steps of every env."""
     gradient_steps: int = 1
     """Gradient steps per update; -1: one per transition collected."""
+    n_steps: Positive[int] = 1
+    """Steps (decisions) of each n-step return the critics learn from (SB3's ``n_steps``, its
+    ``NStepReplayBuffer``: rewards summed over up to n steps, cut at an episode's end); 1: one-step returns."""
     ent_coef: str = "auto"
     """Entropy coefficient: "auto" (learnt, SB3's default), "auto_0.1" (learnt from 0.1) or a number."""
     target_entropy: float | None = None
