@@ -39,19 +39,21 @@ STANDSTILL_SPEED = 1.0
 
 
 class _LastFrames(gym.Wrapper):
-    """Keeps the raw frames before and after the last step, under the agent's observation wrappers."""
+    """Keeps the raw frames before and after the last step, and CarRacing's action of that step, under the agent's
+    observation and action wrappers."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         self.frame: np.ndarray | None = None
         self.previous: np.ndarray | None = None
+        self.action: np.ndarray | None = None
 
     def reset(self, **kwargs):
         self.frame, info = self.env.reset(**kwargs)
         return self.frame, info
 
     def step(self, action):
-        self.previous = self.frame
+        self.previous, self.action = self.frame, np.asarray(action)
         self.frame, *rest = self.env.step(action)
         return (self.frame, *rest)
 
@@ -229,7 +231,8 @@ def play_episode(
 
     def picture(step: Step) -> None:
         row = np.concatenate(renderer.render(recorder.previous, step.observation, step.next_observation), axis=1)
-        on_frame(np.concatenate([_bar(row.shape[1], step.episode_return, step.length, step.action), row], axis=0))
+        bar = _bar(row.shape[1], step.episode_return, step.length, recorder.action)  # what CarRacing received
+        on_frame(np.concatenate([bar, row], axis=0))
 
     try:
         with like_a_worker():

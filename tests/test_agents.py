@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import cv2
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -562,27 +563,39 @@ def test_clip_brake_actions_map_the_agent_box_to_car_racing():
         clip_brake_actions(agent.copy()),
         [[0.0, 0.5, 0.0], [-1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.6, 0.6], [1.0, 1.0, 0.0]],
     )
-    with pytest.raises(UserError, match="action_map: 'squash' is not one of 'env', 'clip_brake'"):
+    with pytest.raises(UserError, match="action_map: 'squash' is not one of 'env', 'clip_brake', 'no_brake'"):
         load_config("sac", None, action_map="squash")
 
 
-def test_clip_brake_training_env_feeds_the_world_model_car_racing_actions(wm_path):
+def test_no_brake_actions_map_steer_and_gas_and_never_brake():
+    from sb3_worldmodel.envs import no_brake_actions
+
+    agent = np.array([[0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], [0.5, 0.2], [2.0, -3.0]], np.float32)
+    mapped = no_brake_actions(agent)
+    np.testing.assert_allclose(mapped, [[0.0, 0.5, 0.0], [-1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.5, 0.6, 0.0], [1, 0, 0]])
+    assert mapped.dtype == np.float32 and no_brake_actions(agent[0]).shape == (3,)
+
+
+@pytest.mark.parametrize("action_map", ["clip_brake", "no_brake"])
+def test_mapped_training_env_feeds_the_world_model_car_racing_actions(action_map, wm_path):
     """The batched training path and the agent's own wrappers see the same frames and h for the same actions."""
-    from sb3_worldmodel.envs import ClipBrakeActions
+    from sb3_worldmodel.envs import map_actions
     from sb3_worldmodel.wrappers import WorldModelObsWrapper
 
-    config = load_config("sac", None, n_envs=1, vec_env="dummy", max_episode_steps=30, action_map="clip_brake")
+    config = load_config("sac", None, n_envs=1, vec_env="dummy", max_episode_steps=30, action_map=action_map)
     venv = make_training_env(config, wm_path, seed=7)
-    single = ClipBrakeActions(WorldModelObsWrapper(make_raw_env(max_episode_steps=30), wm_path))
+    single = map_actions(WorldModelObsWrapper(make_raw_env(max_episode_steps=30), wm_path), action_map)
     direct = WorldModelObsWrapper(make_raw_env(max_episode_steps=30), wm_path)
-    assert venv.action_space == single.action_space == ClipBrakeActions(direct).action_space
+    dims = 3 if action_map == "clip_brake" else 2
+    assert venv.action_space == single.action_space == gym.spaces.Box(-1.0, 1.0, (dims,), np.float32)
     first = venv.reset()[0]
     np.testing.assert_allclose(single.reset(seed=7)[0], first, atol=1e-5)
     np.testing.assert_allclose(direct.reset(seed=7)[0], first, atol=1e-5)
     rng = np.random.default_rng(0)
     for _ in range(12):
-        action = rng.uniform(-1, 1, 3).astype(np.float32)
-        env_action = np.array([action[0], (action[1] + 1) / 2, max(action[2], 0.0)], np.float32)
+        action = rng.uniform(-1, 1, dims).astype(np.float32)
+        brake = max(action[2], 0.0) if dims == 3 else 0.0
+        env_action = np.array([action[0], (action[1] + 1) / 2, brake], np.float32)
         batched = venv.step(action[None])[0][0]
         wrapped = single.step(action)[0]
         by_hand = direct.step(env_action)[0]
@@ -618,3 +631,21 @@ def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, 
     assert agent.policy.action_space.low.tolist() == [-1.0, -1.0, -1.0]
     result = evaluate_agent(out, episodes=1, workers=0, max_episode_steps=20)
     assert result.lengths[0] == 20
+
+
+def test_a_no_brake_agent_acts_in_two_dimensions_and_never_brakes(wm_path, tmp_path):
+    from sb3_worldmodel.play import play
+
+    out = tmp_path / "sac_no_brake"
+    config = {**SB3_TEST_CONFIG, "timesteps": 60, "eval_every": 60, "learning_starts": 10, "batch_size": 16}
+    train_agent("sac", out, wm_path, config={**config, "action_map": "no_brake"}, device="cpu", progress_bar=False)
+    assert json.loads((out / "agent.json").read_text())["action_map"] == "no_brake"
+    agent = load_agent(out)
+    assert agent.make_env().__class__.__name__ == "NoBrakeActions" and agent.policy.action_space.shape == (2,)
+    result = play(agent, trace=tmp_path / "trace.csv", max_episode_steps=20)
+    with open(tmp_path / "trace.csv", newline="") as file:
+        brake = [float(row["brake"]) for row in csv.DictReader(file)]
+    assert len(brake) == result.length == 20 and brake == [0.0] * 20
+    assert result.episode_return == pytest.approx(
+        evaluate_agent(out, seeds=[result.seed], workers=0, max_episode_steps=20).returns[0]
+    )

@@ -72,9 +72,9 @@ class SB3AgentConfig(AgentConfig):
     ``env_frames`` in agent.json counts frames."""
     action_map: str = "env"
     """The agent's action space: "env" (CarRacing's own box; a squashed policy, as SAC's, TQC's and DDPG's, rescales
-    to it and so brakes at 0.5 at its centre) or "clip_brake" ([-1, 1]^3 with gas = (a + 1) / 2 and
-    brake = clip(a, 0, 1), World Models' mapping: no brake at the centre). Part of the agent: training, selection and
-    evaluation alike."""
+    to it and so brakes at 0.5 at its centre), "clip_brake" ([-1, 1]^3 with gas = (a + 1) / 2 and
+    brake = clip(a, 0, 1), World Models' mapping: no brake at the centre) or "no_brake" ([-1, 1]^2: steer, and
+    gas = (a + 1) / 2; never a brake). Part of the agent: training, selection and evaluation alike."""
     gamma: Probability = 0.99
     """Discount (not given in the paper; SB3's default)."""
     features_dim: Positive[int] = 512

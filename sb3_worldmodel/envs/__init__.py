@@ -9,7 +9,14 @@ from sb3_worldmodel.envs import registration  # noqa: F401  (registers the fast 
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
-        "sb3_worldmodel.envs.actions": ["ACTION_MAPS", "ClipBrakeActions", "clip_brake_actions", "map_actions"],
+        "sb3_worldmodel.envs.actions": [
+            "ACTION_MAPS",
+            "ClipBrakeActions",
+            "NoBrakeActions",
+            "clip_brake_actions",
+            "map_actions",
+            "no_brake_actions",
+        ],
         "sb3_worldmodel.envs.car_racing": [
             "CAR_RACING_SOURCE_SHA256",
             "VERIFIED_GYMNASIUM",
