@@ -18,10 +18,6 @@ from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from sb3_worldmodel.errors import UserError
 
-ACTION_MAPS = ("env", "clip_brake", "no_brake")
-"""``"env"``: CarRacing's own action box, unchanged; ``"clip_brake"``: :func:`clip_brake_actions` on [-1, 1]^3;
-``"no_brake"``: :func:`no_brake_actions` on [-1, 1]^2."""
-
 AGENT_ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
 """What an agent with ``action_map: clip_brake`` acts in."""
 NO_BRAKE_ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -91,6 +87,10 @@ class NoBrakeActions(_AgentActions):
 
 _WRAPPERS = {"clip_brake": ClipBrakeActions, "no_brake": NoBrakeActions}
 
+ACTION_MAPS = ("env", *_WRAPPERS)
+"""``"env"``: CarRacing's own action box, unchanged; ``"clip_brake"``: :func:`clip_brake_actions` on [-1, 1]^3;
+``"no_brake"``: :func:`no_brake_actions` on [-1, 1]^2."""
+
 
 def map_actions(env: gym.Env, action_map: str) -> gym.Env:
     """``env`` in the action map's wrapper (:class:`ClipBrakeActions`, :class:`NoBrakeActions`), unchanged for
@@ -99,17 +99,16 @@ def map_actions(env: gym.Env, action_map: str) -> gym.Env:
     return _WRAPPERS[action_map](env) if action_map in _WRAPPERS else env
 
 
-class _VecAgentActions(VecEnvWrapper):
-    """The VecEnv counterpart of an action map's wrapper ``single`` (outside ``VecWorldModel``, for the same
-    reason)."""
+class VecMappedActions(VecEnvWrapper):
+    """The VecEnv counterpart of an action map's wrapper (``ClipBrakeActions`` or ``NoBrakeActions``), put outside
+    ``VecWorldModel`` for the same reason."""
 
-    single: type[_AgentActions]
-
-    def __init__(self, venv) -> None:
-        super().__init__(venv, action_space=self.single.agent_space)
+    def __init__(self, venv, single: type[_AgentActions]) -> None:
+        super().__init__(venv, action_space=single.agent_space)
+        self.to_car_racing = single.to_car_racing
 
     def step_async(self, actions: np.ndarray) -> None:
-        self.venv.step_async(self.single.to_car_racing(np.asarray(actions, dtype=np.float32)))
+        self.venv.step_async(self.to_car_racing(np.asarray(actions, dtype=np.float32)))
 
     def step_wait(self):
         return self.venv.step_wait()
@@ -118,22 +117,7 @@ class _VecAgentActions(VecEnvWrapper):
         return self.venv.reset()
 
 
-class VecClipBrakeActions(_VecAgentActions):
-    """The VecEnv counterpart of :class:`ClipBrakeActions`."""
-
-    single = ClipBrakeActions
-
-
-class VecNoBrakeActions(_VecAgentActions):
-    """The VecEnv counterpart of :class:`NoBrakeActions`."""
-
-    single = NoBrakeActions
-
-
-_VEC_WRAPPERS = {"clip_brake": VecClipBrakeActions, "no_brake": VecNoBrakeActions}
-
-
 def map_vec_actions(venv, action_map: str):
     """The VecEnv counterpart of :func:`map_actions`."""
     check_action_map(action_map)
-    return _VEC_WRAPPERS[action_map](venv) if action_map in _VEC_WRAPPERS else venv
+    return VecMappedActions(venv, _WRAPPERS[action_map]) if action_map in _WRAPPERS else venv
