@@ -285,9 +285,8 @@ def _register_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config",
         metavar="FILE|NAME",
-        help="YAML config over the paper's defaults, or the name of a shipped one (train/agents/NAME.yaml: "
-        + ", ".join(shipped_names("agents"))
-        + ")",
+        help="YAML config over the paper's defaults (its base: key names a config it starts from), or the name "
+        "of a shipped one (train/agents/NAME.yaml: " + ", ".join(shipped_names("agents")) + ")",
     )
     parser.add_argument(
         "--eval-every",

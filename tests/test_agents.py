@@ -73,6 +73,27 @@ def test_config_overrides_and_errors(tmp_path):
         load_config("a2c")
 
 
+def test_config_base_settings_are_overridden_by_the_file(tmp_path):
+    (tmp_path / "short.yaml").write_text("algo: sac\nbase: sac_repeat2\ntimesteps: 2000\n")
+    (tmp_path / "nstep.yaml").write_text("base: short.yaml\nn_steps: 5\n")  # a file base: beside this one
+    config = load_config("sac", tmp_path / "nstep.yaml", learning_starts=100)
+    expected = dataclasses.replace(load_config("sac", "sac_repeat2"), timesteps=2000, n_steps=5, learning_starts=100)
+    assert config == expected
+    (tmp_path / "loop.yaml").write_text("base: loop2.yaml\n")
+    (tmp_path / "loop2.yaml").write_text("base: loop.yaml\n")
+    with pytest.raises(UserError, match=r"loop2.yaml': base: '.*loop.yaml' makes a cycle of bases"):
+        load_config("sac", tmp_path / "loop.yaml")
+    (tmp_path / "other.yaml").write_text("base: ppo_tuned\n")
+    with pytest.raises(UserError, match=r"other.yaml': base: config 'ppo_tuned': is a config for 'ppo', not 'sac'"):
+        load_config("sac", tmp_path / "other.yaml")
+    (tmp_path / "missing.yaml").write_text("base: sac_fast\n")
+    with pytest.raises(UserError, match="base: config 'sac_fast': no such file, and no shipped config"):
+        load_config("sac", tmp_path / "missing.yaml")
+    (tmp_path / "list.yaml").write_text("base: [sac_tuned]\n")
+    with pytest.raises(UserError, match="base: must name a shipped config or a YAML file"):
+        load_config("sac", tmp_path / "list.yaml")
+
+
 def test_clip_range_schedule_decays_per_update():
     schedule = StepDecaySchedule(0.1, 0.01, 0.995, total_timesteps=320 * 1000, timesteps_per_update=320)
 

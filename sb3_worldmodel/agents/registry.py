@@ -79,8 +79,8 @@ def load_config(
     The algorithm's config: the paper's defaults, then a YAML file (or dict), then ``overrides``.
 
     :param algo: an algorithm of :data:`ALGOS`
-    :param config: YAML file (flat mapping of field names; an optional ``algo`` key must match), a dict,
-        or a config object
+    :param config: YAML file (flat mapping of field names; an optional ``algo`` key must match, an optional
+        ``base`` names the config it starts from), a dict, or a config object
     :param where: how errors name a dict or object source (files are named by their path)
     :param overrides: field values that win over the file (None values are ignored)
     :raises UserError: unknown algorithm, unreadable file, unknown field or a value of the wrong type or range
@@ -100,10 +100,34 @@ def load_config(
 def config_file_settings(algo: str, config: str | os.PathLike) -> dict[str, Any]:
     """
     The settings of a config file (or of the shipped config of that name) for ``algo``, its ``algo`` key removed.
+    A ``base`` key names another config (a shipped name, or a file beside this one) whose settings this file's
+    override, so that a variant of a shipped config lists only what it changes.
 
-    :raises UserError: no such file or shipped config, invalid YAML, or a config for another algorithm
+    :raises UserError: no such file or shipped config, invalid YAML, a config for another algorithm, or a ``base``
+        that is not a config name or names a config that leads back to this one
     """
-    return _without_algo(algo, read_yaml(packaged_config(config)), f"config '{config}'")
+    return _settings_over_bases(algo, config, bases=())
+
+
+def _settings_over_bases(algo: str, config: str | os.PathLike, bases: tuple[str, ...]) -> dict[str, Any]:
+    """:func:`config_file_settings`, with ``bases`` the real paths of the configs that led to this one."""
+    where = f"config '{config}'"
+    path = packaged_config(config)
+    settings = _without_algo(algo, read_yaml(path), where)
+    if "base" not in settings:
+        return settings
+    base = settings.pop("base")
+    if not isinstance(base, str) or not base:
+        raise UserError(f"{where}: base: must name a shipped config or a YAML file, got {base!r}")
+    if names_a_file(base) and not os.path.isabs(base):
+        base = os.path.join(os.path.dirname(os.fspath(path)), base)
+    chain = (*bases, os.path.realpath(path))
+    try:
+        if os.path.realpath(packaged_config(base)) in chain:
+            raise UserError(f"'{base}' makes a cycle of bases")
+        return {**_settings_over_bases(algo, base, chain), **settings}
+    except UserError as exc:
+        raise UserError(f"{where}: base: {exc}") from None
 
 
 def _without_algo(algo: str, settings: dict[str, Any], where: str) -> dict[str, Any]:

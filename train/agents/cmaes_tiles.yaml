@@ -3,13 +3,6 @@
 # its lap; skipped_tile_penalty charges 30 per tile left behind unvisited at a training episode's end. Model
 # selection and evaluation play CarRacing's own episodes. docs/results.md lists what each seed scored on a WM2.
 algo: cmaes
+base: cmaes_tuned          # every other setting as there
 
-generations: 40
-popsize: 16
-trials: 2                  # 2 tracks per candidate (the paper: 1; Ha & Schmidhuber: 16)
-no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile
 skipped_tile_penalty: 30.0 # training only: -30 per tile left unvisited behind the furthest one visited
-max_episode_steps: null
-eval_every: 10
-eval_episodes: 10
-batch_episodes: 8

@@ -1,30 +1,10 @@
 # SAC on [z, h] with sac_tuned's settings, each action held for 2 frames (`sb3-wm train sac --config sac_repeat2`):
 # RL Baselines3 Zoo's frame skip for CarRacing. Not in the paper; docs/results.md gives what it measured.
 algo: sac
+base: sac_tuned            # every other setting as there
 
 timesteps: 100000          # decisions (SB3's steps): 200,000 frames (at 50,000 the three seeds averaged 634.4)
-n_envs: 8
-vec_env: subproc
-learning_rate: 7.3e-4      # RL Baselines3 Zoo's SAC/TQC rate for continuous control
-buffer_size: 300000
-batch_size: 256
-learning_starts: 5000
-tau: 0.02                  # faster target updates, as the Zoo's
-gamma: 0.99                # per decision: about 0.995 per frame
-train_freq: 1              # an update every step of the 8 envs ...
-gradient_steps: 2          # ... of 2 gradient steps: one per 4 transitions (the CPU budget)
-ent_coef: auto
-target_entropy: null       # SB3's auto (-3); -6.0 on seeds 0 and 2: 633.4 and 731.6 against 634.7 and 691.7
-use_sde: false
 action_repeat: 2           # part of the agent: selection, evaluate, play and collect repeat too
-
-action_map: clip_brake     # [-1, 1]^3 with brake = clip(a, 0, 1): no brake at the policy's centre
-no_progress_patience: 100  # training only: end an episode after 100 frames (50 decisions) without a new tile ...
-no_progress_penalty: 100.0 # ... with a penalty of 100, so that stopping is not a cheap way out
-
-features_dim: 512          # the paper's 512 layer in front of actor and critics
-pi_arch: [256, 256]
-qf_arch: [256, 256]
-
-eval_every: 25000          # decisions
-eval_episodes: 10
+# With 2 frames a decision, gamma 0.99 is about 0.995 per frame; no_progress_patience (100 frames) is 50
+# decisions and eval_every counts decisions. target_entropy stays SB3's auto (-3); -6.0 on seeds 0 and 2 scored
+# 633.4 and 731.6 against 634.7 and 691.7.
