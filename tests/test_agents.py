@@ -638,9 +638,9 @@ def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():
     assert repeat2 == dataclasses.replace(tuned, action_repeat=2, timesteps=100_000), "drifted from sac_tuned"
 
 
-def test_sac_nstep3_is_sac_repeat2_with_three_step_returns():
+def test_sac_nstep3_is_sac_repeat2_with_three_step_returns_for_longer():
     repeat2, nstep3 = load_config("sac", "sac_repeat2"), load_config("sac", "sac_nstep3")
-    assert nstep3 == dataclasses.replace(repeat2, n_steps=3), "drifted from sac_repeat2"
+    assert nstep3 == dataclasses.replace(repeat2, n_steps=3, timesteps=150_000), "drifted from sac_repeat2"
 
 
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
