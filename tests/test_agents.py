@@ -73,7 +73,7 @@ def test_config_overrides_and_errors(tmp_path):
         load_config("a2c")
 
 
-def test_config_base_settings_are_overridden_by_the_file(tmp_path):
+def test_config_base_settings_are_overridden_by_the_file(tmp_path, monkeypatch):
     (tmp_path / "short.yaml").write_text("algo: sac\nbase: sac_repeat2\ntimesteps: 2000\n")
     (tmp_path / "nstep.yaml").write_text("base: short.yaml\nn_steps: 5\n")  # a file base: beside this one
     config = load_config("sac", tmp_path / "nstep.yaml", learning_starts=100)
@@ -89,6 +89,10 @@ def test_config_base_settings_are_overridden_by_the_file(tmp_path):
     (tmp_path / "missing.yaml").write_text("base: sac_fast\n")
     with pytest.raises(UserError, match="base: config 'sac_fast': no such file, and no shipped config"):
         load_config("sac", tmp_path / "missing.yaml")
+    (tmp_path / "sac_tuned").write_text("timesteps: 7\n")  # a bare base name is the shipped config, not this file
+    (tmp_path / "bare.yaml").write_text("base: sac_tuned\n")
+    monkeypatch.chdir(tmp_path)
+    assert load_config("sac", "bare.yaml") == load_config("sac", TRAIN_DIR / "sac_tuned.yaml")
     (tmp_path / "list.yaml").write_text("base: [sac_tuned]\n")
     with pytest.raises(UserError, match="base: must name a shipped config or a YAML file"):
         load_config("sac", tmp_path / "list.yaml")

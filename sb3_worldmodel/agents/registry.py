@@ -62,6 +62,15 @@ def packaged_config(config: str | os.PathLike) -> str | os.PathLike:
     name = os.fspath(config)
     if os.path.exists(name) or names_a_file(name):
         return config
+    return shipped_config(name)
+
+
+def shipped_config(name: str) -> str:
+    """
+    The path of the config ``name`` shipped in the package (``train/agents/NAME.yaml``).
+
+    :raises UserError: no config of that name is shipped
+    """
     resource = importlib.resources.files(TRAIN_PACKAGE).joinpath("agents", f"{name}.yaml")
     if not resource.is_file():
         shipped = ", ".join(shipped_names("agents"))
@@ -106,26 +115,26 @@ def config_file_settings(algo: str, config: str | os.PathLike) -> dict[str, Any]
     :raises UserError: no such file or shipped config, invalid YAML, a config for another algorithm, or a ``base``
         that is not a config name or names a config that leads back to this one
     """
-    return _settings_over_bases(algo, config, bases=())
+    return _settings_over_bases(algo, packaged_config(config), f"config '{config}'", bases=())
 
 
-def _settings_over_bases(algo: str, config: str | os.PathLike, bases: tuple[str, ...]) -> dict[str, Any]:
-    """:func:`config_file_settings`, with ``bases`` the real paths of the configs that led to this one."""
-    where = f"config '{config}'"
-    path = packaged_config(config)
+def _settings_over_bases(algo: str, path: str | os.PathLike, where: str, bases: tuple[str, ...]) -> dict[str, Any]:
+    """:func:`config_file_settings` of the file ``path``, with ``bases`` the real paths of the configs above it."""
     settings = _without_algo(algo, read_yaml(path), where)
     if "base" not in settings:
         return settings
     base = settings.pop("base")
     if not isinstance(base, str) or not base:
         raise UserError(f"{where}: base: must name a shipped config or a YAML file, got {base!r}")
-    if names_a_file(base) and not os.path.isabs(base):
-        base = os.path.join(os.path.dirname(os.fspath(path)), base)
     chain = (*bases, os.path.realpath(path))
     try:
-        if os.path.realpath(packaged_config(base)) in chain:
+        if names_a_file(base):  # beside this file, or absolute
+            base = base_path = os.path.join(os.path.dirname(os.fspath(path)), base)
+        else:  # a bare name is the shipped config, whatever the current folder holds
+            base_path = shipped_config(base)
+        if os.path.realpath(base_path) in chain:
             raise UserError(f"'{base}' makes a cycle of bases")
-        return {**_settings_over_bases(algo, base, chain), **settings}
+        return {**_settings_over_bases(algo, base_path, f"config '{base}'", chain), **settings}
     except UserError as exc:
         raise UserError(f"{where}: base: {exc}") from None
 
