@@ -86,6 +86,15 @@ def test_config_base_settings_are_overridden_by_the_file(tmp_path, monkeypatch):
     (tmp_path / "other.yaml").write_text("base: ppo_tuned\n")
     with pytest.raises(UserError, match=r"other.yaml': base: config 'ppo_tuned': is a config for 'ppo', not 'sac'"):
         load_config("sac", tmp_path / "other.yaml")
+    (tmp_path / "tqc.yaml").write_text("algo: tqc\nbase: sac_repeat2\nn_critics: 3\n")  # TQC has all of SAC's settings
+    tqc = load_config("tqc", tmp_path / "tqc.yaml")
+    sac = dataclasses.asdict(load_config("sac", "sac_repeat2"))
+    assert tqc.n_critics == 3 and {key: value for key, value in dataclasses.asdict(tqc).items() if key in sac} == sac
+    (tmp_path / "sac.yaml").write_text("algo: sac\nbase: tqc_tuned\n")  # ... but SAC lacks TQC's
+    with pytest.raises(UserError, match=r"sac.yaml': base: config 'tqc_tuned': is a config for 'tqc', not 'sac'"):
+        load_config("sac", tmp_path / "sac.yaml")
+    with pytest.raises(UserError, match="config 'sac_tuned': is a config for 'sac', not 'tqc'"):  # only as a base
+        load_config("tqc", "sac_tuned")
     (tmp_path / "missing.yaml").write_text("base: sac_fast\n")
     with pytest.raises(UserError, match="base: config 'sac_fast': no such file, and no shipped config"):
         load_config("sac", tmp_path / "missing.yaml")

@@ -110,17 +110,24 @@ def config_file_settings(algo: str, config: str | os.PathLike) -> dict[str, Any]
     """
     The settings of a config file (or of the shipped config of that name) for ``algo``, its ``algo`` key removed.
     A ``base`` key names another config (a shipped name, or a file beside this one) whose settings this file's
-    override, so that a variant of a shipped config lists only what it changes.
+    override, so that a variant of a shipped config lists only what it changes. A base may be a config for
+    another algorithm whose settings ``algo`` has too (TQC's are SAC's and more, so a TQC config may start
+    from a SAC one).
 
     :raises UserError: no such file or shipped config, invalid YAML, a config for another algorithm, or a ``base``
-        that is not a config name or names a config that leads back to this one
+        that is not a config name, names a config that leads back to this one, or is for an algorithm with
+        settings ``algo`` lacks
     """
     return _settings_over_bases(algo, packaged_config(config), f"config '{config}'", bases=())
 
 
 def _settings_over_bases(algo: str, path: str | os.PathLike, where: str, bases: tuple[str, ...]) -> dict[str, Any]:
     """:func:`config_file_settings` of the file ``path``, with ``bases`` the real paths of the configs above it."""
-    settings = _without_algo(algo, read_yaml(path), where)
+    # a base's settings must all be ``algo``'s: its algorithm's config class is algo's or a parent of it
+    accepted = (
+        [name for name, cls in CONFIG_CLASSES.items() if issubclass(CONFIG_CLASSES[algo], cls)] if bases else [algo]
+    )
+    settings = _without_algo(algo, read_yaml(path), where, accepted)
     if "base" not in settings:
         return settings
     base = settings.pop("base")
@@ -139,10 +146,11 @@ def _settings_over_bases(algo: str, path: str | os.PathLike, where: str, bases: 
         raise UserError(f"{where}: base: {exc}") from None
 
 
-def _without_algo(algo: str, settings: dict[str, Any], where: str) -> dict[str, Any]:
+def _without_algo(algo: str, settings: dict[str, Any], where: str, accepted: list[str] | None = None) -> dict[str, Any]:
+    """``settings`` without their ``algo`` key, which must be ``algo`` or one of ``accepted``."""
     settings = dict(settings)
     file_algo = settings.pop("algo", algo)
-    if file_algo != algo:
+    if file_algo not in (accepted or [algo]):
         raise UserError(f"{where}: is a config for {file_algo!r}, not {algo!r}")
     return settings
 
