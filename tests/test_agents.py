@@ -195,6 +195,41 @@ def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     assert len(result.returns) == 2 and all(length == 50 for length in result.lengths)
 
 
+def test_final_selection_replays_the_best_checks_and_keeps_the_best_over_all_their_episodes(wm_path, tmp_path):
+    out = tmp_path / "ppo"
+    config = {**SB3_TEST_CONFIG, "batch_size": 20, "final_selection_episodes": 2, "final_selection_top": 2}
+    train_agent("ppo", out, wm_path, config=config, timesteps=300, device="cpu", progress_bar=False)
+    checks = {int(row["timesteps"]): float(row["mean"]) for row in _episodes(out / "selection.csv")}
+    top = sorted(checks, key=lambda t: -checks[t])[:2]
+    assert len(checks) == 4 and sorted(p.name for p in (out / "candidates").iterdir()) == sorted(
+        f"model_{t}.zip" for t in top
+    )
+    rows = _episodes(out / "final_selection.csv")
+    assert [int(row["timesteps"]) for row in rows] == top
+    for row in rows:
+        assert float(row["check_mean"]) == checks[int(row["timesteps"])]
+        assert float(row["mean"]) == pytest.approx((float(row["check_mean"]) + float(row["final_mean"])) / 2)
+    winner = max(rows, key=lambda row: float(row["mean"]))
+    assert [row["chosen"] for row in rows] == ["1" if row is winner else "0" for row in rows]
+    t = int(winner["timesteps"])
+    assert (out / "best_model.zip").read_bytes() == (out / "candidates" / f"model_{t}.zip").read_bytes()
+    info = json.loads((out / "agent.json").read_text())
+    assert info["seeds"]["final_selection"] == [900_002, 900_003]
+    assert info["progress"]["best_timesteps"] == t and info["progress"]["final_selection"]["episodes"] == 4
+    # 4 checks (at 100, 200, 300 and 320, where PPO ends) of 2 episodes, then the final selection's 2 x 2
+    assert info["progress"]["eval_frames"] == (4 * 2 + 2 * 2) * 50
+    # the final-selection seeds replayed on the winner give what the final selection measured
+    again = evaluate_agent(out, episodes=2, seed=900_002, workers=0, max_episode_steps=50)
+    assert np.mean(again.returns) == pytest.approx(float(winner["final_mean"]))
+
+    # Resumed for longer, the kept candidates follow the best checks and the final selection runs again.
+    train_agent("ppo", out, wm_path, config=config, timesteps=400, device="cpu", progress_bar=False)
+    checks = {int(row["timesteps"]): float(row["mean"]) for row in _episodes(out / "selection.csv")}
+    top = sorted(checks, key=lambda t: -checks[t])[:2]
+    assert sorted(p.name for p in (out / "candidates").iterdir()) == sorted(f"model_{t}.zip" for t in top)
+    assert [int(row["timesteps"]) for row in _episodes(out / "final_selection.csv")] == top
+
+
 def test_no_progress_termination_ends_a_standing_car():
     env = make_raw_env(max_episode_steps=200, no_progress_patience=30)
     env.reset(seed=0)

@@ -15,6 +15,8 @@ from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
 LR_SCHEDULES = ("constant", "linear")
+SELECTION_SEEDS = 100_000
+"""Model selection's seeds, 900_000 .. 999_999: checks and final selection together play no more tracks."""
 
 
 @dataclass
@@ -54,6 +56,13 @@ class SB3AgentConfig(AgentConfig):
     """VecEnv class of the raw-frame envs: "subproc" (one process each) or "dummy" (in-process)."""
     eval_workers: NonNegative[int] = 0
     """Worker processes of the model-selection evaluations (0: in the training process)."""
+    final_selection_episodes: NonNegative[int] = 0
+    """At the end of training, the ``final_selection_top`` best checks each play this many more selection episodes
+    (the seeds after the checks'), and the one with the best mean over all its selection episodes becomes
+    best_model.zip (0: none; the best check wins, the paper's selection). Their frames count in env_frames."""
+    final_selection_top: Positive[int] = 3
+    """How many of the best checks (by their selection mean) the final selection replays; their models wait in
+    ``candidates/`` until then."""
     learning_rate: Positive[float] = 1e-4
     """Adam learning rate of actor and critic (the paper: 0.0001)."""
     lr_schedule: str = "constant"
@@ -95,6 +104,12 @@ class SB3AgentConfig(AgentConfig):
         if self.vec_env not in ("subproc", "dummy"):
             raise UserError(f"config vec_env: {self.vec_env!r} is not one of 'subproc', 'dummy'")
         check_action_map(self.action_map)
+        if self.eval_episodes + self.final_selection_episodes > SELECTION_SEEDS:
+            raise UserError(
+                f"config eval_episodes + final_selection_episodes: "
+                f"{self.eval_episodes + self.final_selection_episodes} is more than the {SELECTION_SEEDS:,} "
+                "selection seeds"
+            )
         if self.lr_schedule not in LR_SCHEDULES:
             raise UserError(
                 f"config lr_schedule: {self.lr_schedule!r} is not one of {', '.join(map(repr, LR_SCHEDULES))}"

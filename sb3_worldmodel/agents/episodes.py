@@ -109,6 +109,8 @@ class AgentSpec:
     """Agent folder to load."""
     which: str = "best"
     """Model file of the folder: "best" or "last"."""
+    candidate: int | None = None
+    """Instead of ``which``, the folder's final-selection candidate checked at this many timesteps."""
     world_model: str | None = None
     """World-model checkpoint of controller tasks (instead of ``agent_dir``)."""
     fast_env: bool = True
@@ -146,7 +148,7 @@ class AgentSpec:
             if self.batch_episodes > 1:
                 return controller, LockstepEpisodes(world_model, make_env)
             return controller, WorldModelObsWrapper(make_env(), world_model)
-        agent = load_agent(self.agent_dir, self.which, device="cpu", check_hash=False)
+        agent = load_agent(self.agent_dir, self.which, device="cpu", check_hash=False, candidate=self.candidate)
         return agent, agent.make_env(max_episode_steps=self.max_episode_steps)
 
 

@@ -7,6 +7,9 @@ The agent folder that ``sb3-wm train`` writes, and :func:`load_agent`, which reb
     episodes.csv        every training episode's return (SB3)
     generations.csv     best, mean, worst return and sigma per generation (CMA-ES)
     selection.csv       model-selection evaluations (fixed seeds)
+    final_selection.csv with final_selection_episodes: the best checks replayed on more selection seeds (SB3)
+    candidates/         with final_selection_episodes: the best checks' models, model_<timesteps>.zip (and their
+                        obs_stats_<timesteps>.npz), kept for the final selection and after it (SB3)
     best_candidate.npz  best single candidate of any generation, on its generation's tracks (CMA-ES)
     es_state.pkl        pickled CMA-ES state, for resuming (CMA-ES)
     replay_buffer.pkl   with save_replay_buffer: the replay buffer of the last checkpoint (DDPG, SAC, TQC)
@@ -59,10 +62,12 @@ OBS_PIXELS = "pixels"
 AGENT_FILE = "agent.json"
 AGENT_FORMAT = "sb3-worldmodel-agent"
 AGENT_FORMAT_VERSION = 1
+CANDIDATES_DIR = "candidates"
 
 # Episode seed ranges, kept disjoint so that no evaluation track was ever seen in training or selection:
 #   [0, 900_000)             data collection (`sb3-wm collect --seed S` uses S, S+1, ...)
-#   [900_000, 1_000_000)     model selection during training (the same eval_episodes seeds at every check)
+#   [900_000, 1_000_000)     model selection during training (the same eval_episodes seeds at every check, then
+#                            the next final_selection_episodes for the final selection)
 #   [1_000_000, 2_000_000)   final evaluation (`sb3-wm evaluate`: S .. S+N-1, S = 1_000_000 by default)
 #   [2_000_000, 2**31)       training episodes (SB3 env seeds; CMA-ES generation seeds)
 SELECTION_SEED = 900_000
@@ -127,6 +132,7 @@ def new_agent_info(
         "seed": seed,
         "seeds": {
             "selection": list(range(SELECTION_SEED, SELECTION_SEED + config.eval_episodes)),
+            **final_selection_seeds(config),
             **(extra_seeds or {}),
         },
         "files": dict(MODEL_FILES[algo]),
@@ -155,6 +161,19 @@ def new_agent_info(
             "interpolation": "area",
         }
     return info
+
+
+def final_selection_seeds(config: AgentConfig) -> dict[str, list[int]]:
+    """``{"final_selection": seeds}``, the selection seeds after the checks', where the config has a final selection."""
+    episodes = getattr(config, "final_selection_episodes", 0)
+    first = SELECTION_SEED + config.eval_episodes
+    return {"final_selection": list(range(first, first + episodes))} if episodes else {}
+
+
+def candidate_files(timesteps: int) -> tuple[str, str]:
+    """The model file and observation statistics (``normalize_obs``) of the final-selection candidate checked at
+    ``timesteps``, relative to the agent folder."""
+    return f"{CANDIDATES_DIR}/model_{timesteps}.zip", f"{CANDIDATES_DIR}/obs_stats_{timesteps}.npz"
 
 
 def resolve_world_model(info: dict[str, Any], agent_dir: Path, check_hash: bool = True) -> Path:
@@ -253,7 +272,11 @@ class Agent:
 
 
 def load_agent(
-    agent_dir: str | os.PathLike, which: str = "best", device: str = "cpu", check_hash: bool = True
+    agent_dir: str | os.PathLike,
+    which: str = "best",
+    device: str = "cpu",
+    check_hash: bool = True,
+    candidate: int | None = None,
 ) -> Agent:
     """
     Rebuild a trained agent from its folder.
@@ -262,6 +285,7 @@ def load_agent(
     :param which: "best" (the model-selection winner) or "last" (the end of training)
     :param device: torch device of the policy and world model
     :param check_hash: warn when the world model no longer matches the agent's record
+    :param candidate: instead of ``which``, the final-selection candidate checked at this many timesteps (SB3)
     :raises UserError: missing folder, agent.json, model file or world model
     """
     if which not in ("best", "last"):
@@ -269,6 +293,10 @@ def load_agent(
     agent_dir = resolve_path(agent_dir)
     info = read_agent_info(agent_dir)
     model_path = agent_dir / MODEL_FILES[info["algo"]][which]
+    stats_path = agent_dir / OBS_STATS_FILES[which]
+    if candidate is not None:
+        which = "candidate"
+        model_path, stats_path = (agent_dir / name for name in candidate_files(candidate))
     if not model_path.is_file():
         hint = " (no model selection ran yet; use which='last')" if which == "best" else " (training never saved)"
         raise UserError(f"agent folder '{agent_dir}': {model_path.name} is missing{hint}")
@@ -287,7 +315,7 @@ def load_agent(
         custom_objects = acting_objects(info["algo"], config, env.observation_space, env.action_space, pixels)
         env.close()
         if getattr(config, "normalize_obs", False):
-            stats = ObservationStats.load(agent_dir / OBS_STATS_FILES[which], env.observation_space.shape)
+            stats = ObservationStats.load(stats_path, env.observation_space.shape)
             normalize = stats.normalize
     policy = load_policy(info["algo"], model_path, device, custom_objects)
     if world_model is not None and info["algo"] not in SB3_ALGORITHMS:

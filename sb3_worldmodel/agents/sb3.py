@@ -11,6 +11,7 @@ import math
 import operator
 import os
 import shutil
+import warnings
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -24,8 +25,10 @@ from sb3_worldmodel.agents.configs import SB3AgentConfig
 from sb3_worldmodel.agents.episodes import AgentSpec, make_runner
 from sb3_worldmodel.agents.folder import (
     AGENT_FILE,
+    CANDIDATES_DIR,
     OBS_WORLD_MODEL,
     Agent,
+    candidate_files,
     check_resume,
     new_agent_info,
     read_agent_info,
@@ -355,6 +358,11 @@ class ModelSelectionCallback(BaseCallback):
     ``best_model.zip``. Each check also saves ``model.zip`` (the checkpoint a rerun resumes from) and the
     progress in agent.json.
 
+    With ``final_selection_episodes``, the ``final_selection_top`` best checks keep their models in
+    ``candidates/``, and at the end each plays that many more selection episodes: the best mean over all of a
+    check's selection episodes wins ``best_model.zip`` (``final_selection.csv``). Ten episodes rate a policy to
+    about +-50 on CarRacing, so the best check of ten episodes is often not the best policy.
+
     :param agent_dir: the agent folder
     :param info: its agent.json content
     :param config: the run's config (eval_every, eval_episodes, eval_workers, max_episode_steps)
@@ -388,6 +396,7 @@ class ModelSelectionCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self._next_eval = (self.num_timesteps // self.config.eval_every + 1) * self.config.eval_every
         self._last_eval = self.num_timesteps
+        self._checks = _selection_means(self.agent_dir / "selection.csv")
         self._file, self._writer = _csv_appender(
             self.agent_dir / "selection.csv", ["timesteps", "mean", "std", "min", "max", "best"]
         )
@@ -416,6 +425,8 @@ class ModelSelectionCallback(BaseCallback):
         if self._file is not None:
             self._file.close()
             self._file = None
+        if self.config.final_selection_episodes:
+            self._final_selection()
 
     def _select(self) -> None:
         files = MODEL_FILES[self.info["algo"]]
@@ -439,6 +450,9 @@ class ModelSelectionCallback(BaseCallback):
                 stats = self.agent_dir / OBS_STATS_FILES["last"]
                 atomic_write(self.agent_dir / OBS_STATS_FILES["best"], lambda tmp: shutil.copyfile(stats, tmp))
         self._last_eval = self.num_timesteps
+        self._checks[int(self.num_timesteps)] = mean
+        if self.config.final_selection_episodes:
+            self._keep_candidates(last)
         row = [self.num_timesteps, mean, float(returns.std()), float(returns.min()), float(returns.max())]
         self._writer.writerow([*row, self.best_score])
         self._file.flush()
@@ -456,3 +470,77 @@ class ModelSelectionCallback(BaseCallback):
         info.setdefault("progress", {}).update(progress)
         write_json(self.agent_dir / AGENT_FILE, info)
         self.info["progress"] = info["progress"]
+
+    def _keep_candidates(self, last: Path) -> None:
+        """This check's model into ``candidates/`` if it is among the best checks; the ones that no longer are, out."""
+        top = _best_checks(self._checks, self.config.final_selection_top)
+        (self.agent_dir / CANDIDATES_DIR).mkdir(exist_ok=True)
+        model_name, stats_name = candidate_files(int(self.num_timesteps))
+        if self.num_timesteps in top:
+            atomic_write(self.agent_dir / model_name, lambda tmp: shutil.copyfile(last, tmp))
+            if self.config.normalize_obs:
+                stats = self.agent_dir / OBS_STATS_FILES["last"]
+                atomic_write(self.agent_dir / stats_name, lambda tmp: shutil.copyfile(stats, tmp))
+        keep = {name for timesteps in top for name in candidate_files(timesteps)}
+        for path in (self.agent_dir / CANDIDATES_DIR).iterdir():
+            if f"{CANDIDATES_DIR}/{path.name}" not in keep:
+                path.unlink()
+
+    def _final_selection(self) -> None:
+        """The best checks replayed on the final-selection seeds; the best over all its episodes -> best_model."""
+        config, seeds = self.config, self.info["seeds"]["final_selection"]
+        rows = []
+        for timesteps in _best_checks(self._checks, config.final_selection_top):
+            if not (self.agent_dir / candidate_files(timesteps)[0]).is_file():
+                warnings.warn(
+                    f"agent folder '{self.agent_dir}': the check at {timesteps} timesteps kept no model in "
+                    f"{CANDIDATES_DIR}/ (it ran without final_selection_episodes); left out of the final selection",
+                    stacklevel=2,
+                )
+                continue
+            spec = AgentSpec(str(self.agent_dir), candidate=timesteps, max_episode_steps=config.max_episode_steps)
+            with make_runner(spec, config.eval_workers) as runner:
+                returns, lengths = runner.run(seeds)
+            self.eval_frames += int(lengths.sum())
+            check = self._checks[timesteps]
+            mean = (check * config.eval_episodes + float(returns.sum())) / (config.eval_episodes + len(seeds))
+            rows.append([timesteps, check, float(returns.mean()), mean])
+        if not rows:
+            return
+        winner = max(rows, key=lambda row: row[3])  # the first of equals: the better check
+        model_name, stats_name = candidate_files(winner[0])
+        files = MODEL_FILES[self.info["algo"]]
+        atomic_write(self.agent_dir / files["best"], lambda tmp: shutil.copyfile(self.agent_dir / model_name, tmp))
+        if config.normalize_obs:
+            stats = self.agent_dir / stats_name
+            atomic_write(self.agent_dir / OBS_STATS_FILES["best"], lambda tmp: shutil.copyfile(stats, tmp))
+
+        def write_rows(tmp: Path) -> None:
+            with open(tmp, "w", newline="") as file:
+                writer = csv.writer(file)
+                writer.writerow(["timesteps", "check_mean", "final_mean", "mean", "chosen"])
+                writer.writerows([*row, int(row is winner)] for row in rows)
+
+        atomic_write(self.agent_dir / "final_selection.csv", write_rows)
+        self.logger.record("eval/final_selection_mean", winner[3])
+        info = read_agent_info(self.agent_dir)
+        info["progress"].update(
+            eval_frames=self.eval_frames,
+            best_timesteps=winner[0],
+            final_selection={"timesteps": winner[0], "mean": winner[3], "episodes": config.eval_episodes + len(seeds)},
+        )
+        write_json(self.agent_dir / AGENT_FILE, info)
+        self.info["progress"] = info["progress"]
+
+
+def _selection_means(path: Path) -> dict[int, float]:
+    """The selection mean of each check a run made so far, by its timesteps (``selection.csv``)."""
+    if not path.is_file():
+        return {}
+    with open(path, newline="") as file:
+        return {int(row["timesteps"]): float(row["mean"]) for row in csv.DictReader(file)}
+
+
+def _best_checks(checks: dict[int, float], top: int) -> list[int]:
+    """The timesteps of the ``top`` best checks by their selection mean, best first (the earlier of equals)."""
+    return sorted(checks, key=lambda timesteps: (-checks[timesteps], timesteps))[:top]
