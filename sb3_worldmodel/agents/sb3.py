@@ -360,8 +360,8 @@ class ModelSelectionCallback(BaseCallback):
 
     With ``final_selection_episodes``, the ``final_selection_top`` best checks keep their models in
     ``candidates/``, and at the end each plays that many more selection episodes: the best mean over all of a
-    check's selection episodes wins ``best_model.zip`` (``final_selection.csv``). Ten episodes rate a policy to
-    about +-50 on CarRacing, so the best check of ten episodes is often not the best policy.
+    check's selection episodes wins ``best_model.zip`` (``final_selection.csv``). Ten CarRacing tracks rate a policy
+    only roughly, so the best of several close checks is often not the best policy.
 
     :param agent_dir: the agent folder
     :param info: its agent.json content
@@ -523,6 +523,7 @@ class ModelSelectionCallback(BaseCallback):
 
         atomic_write(self.agent_dir / "final_selection.csv", write_rows)
         self.logger.record("eval/final_selection_mean", winner[3])
+        self.logger.dump(self.num_timesteps)  # training has ended: nothing else writes the logs out
         info = read_agent_info(self.agent_dir)
         info["progress"].update(
             eval_frames=self.eval_frames,

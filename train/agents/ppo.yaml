@@ -40,5 +40,7 @@ frame_stack: 2
 eval_every: 20000          # timesteps between checks (not in the paper)
 eval_episodes: 10          # "10 test rollouts", on the fixed seeds 900000 .. 900009
 eval_workers: 0            # 0: checks run in the training process; N: in N worker processes
+final_selection_episodes: 0 # N: the best checks replay N more selection episodes at the end ...
+final_selection_top: 3      # ... these 3; the best over all its episodes becomes best_model.zip
 max_episode_steps: null    # null: CarRacing's 1000 steps
 fast_env: true             # the fast pixel-identical CarRacing-v3 (false = --stock-env)

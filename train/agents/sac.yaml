@@ -32,5 +32,7 @@ frame_stack: 2
 eval_every: 20000
 eval_episodes: 10
 eval_workers: 0
+final_selection_episodes: 0
+final_selection_top: 3
 max_episode_steps: null
 fast_env: true
