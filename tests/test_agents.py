@@ -221,6 +221,8 @@ def test_final_selection_replays_the_best_checks_and_keeps_the_best_over_all_the
     # the final-selection seeds replayed on the winner give what the final selection measured
     again = evaluate_agent(out, episodes=2, seed=900_002, workers=0, max_episode_steps=50)
     assert np.mean(again.returns) == pytest.approx(float(winner["final_mean"]))
+    with pytest.raises(UserError, match=r"model_150\.zip is missing \(that check is not among the best kept"):
+        load_agent(out, candidate=150)  # no check at 150 timesteps
 
     # Resumed for longer, the kept candidates follow the best checks and the final selection runs again.
     train_agent("ppo", out, wm_path, config=config, timesteps=400, device="cpu", progress_bar=False)

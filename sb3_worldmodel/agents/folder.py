@@ -298,7 +298,11 @@ def load_agent(
         which = "candidate"
         model_path, stats_path = (agent_dir / name for name in candidate_files(candidate))
     if not model_path.is_file():
-        hint = " (no model selection ran yet; use which='last')" if which == "best" else " (training never saved)"
+        hint = {
+            "best": " (no model selection ran yet; use which='last')",
+            "last": " (training never saved)",
+            "candidate": " (that check is not among the best kept for the final selection)",
+        }[which]
         raise UserError(f"agent folder '{agent_dir}': {model_path.name} is missing{hint}")
     world_model = None
     if info["obs"] == OBS_WORLD_MODEL:
