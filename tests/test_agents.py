@@ -69,6 +69,8 @@ def test_config_overrides_and_errors(tmp_path):
         load_config("ppo", tmp_path / "missing.yaml")
     with pytest.raises(UserError, match="PPO needs at least 2"):
         load_config("ppo", {"batch_size": 1})
+    with pytest.raises(UserError, match=r"eval_episodes \+ final_selection_episodes: 100001 is more than the 100,000"):
+        load_config("sac", {"final_selection_episodes": 99_991})
     with pytest.raises(UserError, match="unknown algorithm 'a2c'"):
         load_config("a2c")
 

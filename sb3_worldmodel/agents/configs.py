@@ -16,7 +16,8 @@ from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
 LR_SCHEDULES = ("constant", "linear")
 SELECTION_SEEDS = 100_000
-"""Model selection's seeds, 900_000 .. 999_999: checks and final selection together play no more tracks."""
+"""How many seeds model selection has (900_000 .. 999_999, up to the evaluation seeds): checks and final selection
+together play no more tracks."""
 
 
 @dataclass

@@ -39,7 +39,7 @@ import torch
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
-from sb3_worldmodel.agents.configs import AgentConfig
+from sb3_worldmodel.agents.configs import SELECTION_SEEDS, AgentConfig
 from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import (
@@ -71,7 +71,7 @@ CANDIDATES_DIR = "candidates"
 #   [1_000_000, 2_000_000)   final evaluation (`sb3-wm evaluate`: S .. S+N-1, S = 1_000_000 by default)
 #   [2_000_000, 2**31)       training episodes (SB3 env seeds; CMA-ES generation seeds)
 SELECTION_SEED = 900_000
-EVAL_SEED = 1_000_000
+EVAL_SEED = SELECTION_SEED + SELECTION_SEEDS  # 1_000_000
 TRAIN_SEED_BASE = 2_000_000
 SEED_LIMIT = 2**31
 
