@@ -234,6 +234,31 @@ def test_final_selection_replays_the_best_checks_and_keeps_the_best_over_all_the
     assert [int(row["timesteps"]) for row in _episodes(out / "final_selection.csv")] == top
 
 
+def test_final_selection_on_a_run_resumed_without_candidates_leaves_out_the_checks_it_has_no_model_of(
+    wm_path, tmp_path
+):
+    out = tmp_path / "ppo"
+    plain = {**SB3_TEST_CONFIG, "batch_size": 20}
+    train_agent("ppo", out, wm_path, config=plain, timesteps=200, device="cpu", progress_bar=False)
+    assert not (out / "candidates").exists()
+    # a folder from before the final selection existed: its agent.json has neither setting, so a resume may turn it on
+    info = json.loads((out / "agent.json").read_text())
+    del info["config"]["final_selection_episodes"], info["config"]["final_selection_top"]
+    (out / "agent.json").write_text(json.dumps(info))
+    # resumed with the final selection on: only the checks made from now on keep a model
+    config = {**plain, "final_selection_episodes": 2, "final_selection_top": 4}
+    with pytest.warns(UserWarning, match=r"the check at 100 timesteps kept no model in candidates/") as caught:
+        train_agent("ppo", out, wm_path, config=config, timesteps=400, device="cpu", progress_bar=False)
+    checks = {int(row["timesteps"]): float(row["mean"]) for row in _episodes(out / "selection.csv")}
+    assert sorted(checks) == [100, 200, 300, 400]
+    assert sum("kept no model" in str(warning.message) for warning in caught) == 2  # the checks at 100 and 200
+    rows = _episodes(out / "final_selection.csv")
+    assert sorted(int(row["timesteps"]) for row in rows) == [300, 400]
+    winner = next(row for row in rows if row["chosen"] == "1")
+    kept = out / "candidates" / f"model_{winner['timesteps']}.zip"
+    assert (out / "best_model.zip").read_bytes() == kept.read_bytes()
+
+
 def test_no_progress_termination_ends_a_standing_car():
     env = make_raw_env(max_episode_steps=200, no_progress_patience=30)
     env.reset(seed=0)
