@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -651,6 +652,26 @@ def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):
         with pytest.raises(UserError, match=f"checkpoint '.*{damaged}': unreadable .*delete it to {advice}"):
             train_agent("sac", out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
         (out / damaged).write_bytes(kept)
+
+
+def test_how_often_the_checks_run_leaves_the_training_run_alone(wm_path, tmp_path):
+    # so a run that checks more often is the same run with more checks: its selection alone differs
+    config = {**SB3_TEST_CONFIG, "learning_starts": 20, "batch_size": 16, "buffer_size": 1000, "n_steps": 3}
+    for every in (40, 120):
+        out = tmp_path / f"every_{every}"
+        config["eval_every"] = every
+        train_agent("sac", out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+    often, rarely = (
+        [row[:4] for row in csv.reader((tmp_path / f"every_{e}" / "episodes.csv").read_text().splitlines())]
+        for e in (40, 120)
+    )  # all but the wall time
+    assert often[0] == ["timesteps", "env", "return", "length"] and len(often) > 2 and often == rarely
+    assert len(_episodes(tmp_path / "every_40" / "selection.csv")) == 3
+    weights = []
+    for every in (40, 120):
+        with zipfile.ZipFile(tmp_path / f"every_{every}" / "model.zip") as model:
+            weights.append(model.read("policy.pth"))
+    assert weights[0] == weights[1]
 
 
 def test_clip_brake_actions_map_the_agent_box_to_car_racing():
