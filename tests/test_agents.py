@@ -662,10 +662,10 @@ def test_how_often_the_checks_run_leaves_the_training_run_alone(wm_path, tmp_pat
         config["eval_every"] = every
         train_agent("sac", out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
     often, rarely = (
-        [row[:4] for row in csv.reader((tmp_path / f"every_{e}" / "episodes.csv").read_text().splitlines())]
-        for e in (40, 120)
+        [{key: value for key, value in row.items() if key != "seconds"} for row in _episodes(out)]
+        for out in (tmp_path / "every_40" / "episodes.csv", tmp_path / "every_120" / "episodes.csv")
     )  # all but the wall time
-    assert often[0] == ["timesteps", "env", "return", "length"] and len(often) > 2 and often == rarely
+    assert len(often) >= 2 and set(often[0]) == {"timesteps", "env", "return", "length"} and often == rarely
     assert len(_episodes(tmp_path / "every_40" / "selection.csv")) == 3
     weights = []
     for every in (40, 120):
