@@ -526,15 +526,15 @@ def bench_train(
         try:
             count = 5 if quick else gradient_steps
             filled = 30 if quick else 300
-            for label, algo, fused in (
-                ("DDPG", "ddpg", True),
-                ("DDPG, fused_adam false", "ddpg", False),
-                ("SAC", "sac", True),
-                ("TQC", "tqc", True),
+            for label, algo, settings in (
+                ("DDPG", "ddpg", {}),
+                ("DDPG, fused_adam false", "ddpg", {"fused_adam": False}),
+                ("SAC", "sac", {}),
+                ("TQC", "tqc", {}),
+                ("CrossQ (critics 1024, 1024)", "crossq", {}),
+                ("CrossQ, qf_arch [256, 256] (SAC's critics)", "crossq", {"qf_arch": [256, 256]}),
             ):
-                config = load_config(
-                    algo, None, n_envs=1, vec_env="dummy", batch_size=256, learning_starts=filled, fused_adam=fused
-                )
+                config = load_config(algo, settings, n_envs=1, vec_env="dummy", batch_size=256, learning_starts=filled)
                 model = build_model(algo, dataclasses.replace(config, buffer_size=2_000), env, False, 0, "cpu", None)
                 model.learn(filled)  # random actions into the buffer; learning starts after them
                 start = time.perf_counter()

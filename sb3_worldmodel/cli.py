@@ -247,7 +247,7 @@ def _train(args: argparse.Namespace) -> None:
 
 @_command(
     "train",
-    "Train a CMA-ES controller or an SB3 agent (PPO, DDPG, SAC, TQC) on world-model observations (or an SB3 "
+    "Train a CMA-ES controller or an SB3 agent (PPO, DDPG, SAC, TQC, CrossQ) on world-model observations (or an SB3 "
     "agent on pixels) into an agent folder; rerun the same command to resume.",
 )
 def _register_train(parser: argparse.ArgumentParser) -> None:

@@ -41,7 +41,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_yaml_configs_are_the_paper_defaults():
-    for algo in ("cmaes", "ppo", "ddpg", "sac", "tqc"):
+    for algo in ("cmaes", "ppo", "ddpg", "sac", "tqc", "crossq"):
         config = load_config(algo, TRAIN_DIR / f"{algo}.yaml")
         assert config == load_config(algo)
     ppo = load_config("ppo")
@@ -539,8 +539,10 @@ def test_fused_adam_is_a_setting_of_every_sb3_algorithm():
 
     env = SimpleNamespace(action_space=spaces.Box(-1, 1, (3,)), observation_space=spaces.Box(-1, 1, (288,)))
     for algo, entry in SB3_ALGORITHMS.items():
-        eps = 1e-5 if algo == "ppo" else 1e-8
-        for fused, expected in ((True, {"eps": eps, "fused": True}), (False, {"eps": eps})):
+        eps = {"eps": 1e-5 if algo == "ppo" else 1e-8}
+        if algo == "crossq":
+            eps["betas"] = (0.5, 0.999)  # CrossQ's own Adam, which sb3-contrib only fills in when given no kwargs
+        for fused, expected in ((True, {**eps, "fused": True}), (False, eps)):
             kwargs = entry.make_kwargs(load_config(algo, {"fused_adam": fused}), env, False)
             assert kwargs["policy_kwargs"]["optimizer_kwargs"] == expected, (algo, fused)
 
@@ -598,7 +600,8 @@ def test_training_input_errors(wm_path, tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("algo", "use_sde", "target_entropy", "n_steps"), [("sac", False, -6.0, 3), ("tqc", True, None, 1)]
+    ("algo", "use_sde", "target_entropy", "n_steps"),
+    [("sac", False, -6.0, 3), ("tqc", True, None, 1), ("crossq", False, None, 3)],
 )
 def test_off_policy_algorithms_use_the_features_layer_and_evaluate(
     algo, use_sde, target_entropy, n_steps, wm_path, tmp_path
@@ -618,7 +621,7 @@ def test_off_policy_algorithms_use_the_features_layer_and_evaluate(
     # n-step returns are SB3's own: its NStepReplayBuffer, which hands the critics gamma^k discounts
     assert trained.n_steps == n_steps and isinstance(trained.replay_buffer, NStepReplayBuffer) == (n_steps > 1)
     agent = load_agent(out, which="last")  # acting objects rebuilt from the config: gSDE's actor has other layers
-    assert type(agent.policy).__name__ == algo.upper() and agent.policy.policy.actor.use_sde == use_sde
+    assert type(agent.policy) is SB3_ALGORITHMS[algo].sb3_class and agent.policy.policy.actor.use_sde == use_sde
     extractor = agent.policy.policy.actor.features_extractor
     assert isinstance(extractor, WorldModelExtractor) and extractor.features_dim == 512
     if algo == "tqc":
@@ -631,6 +634,30 @@ def test_off_policy_algorithms_use_the_features_layer_and_evaluate(
         load_config(algo, {"ent_coef": "0.1", "target_entropy": -6.0})
     with pytest.raises(UserError, match="n_steps"):
         load_config(algo, {"n_steps": 0})
+
+
+def test_crossq_has_no_target_critics_and_acts_with_its_normalisation_statistics_frozen(wm_path, tmp_path):
+    from sb3_contrib.common.torch_layers import BatchRenorm1d
+
+    out = tmp_path / "crossq"
+    config = {**SB3_TEST_CONFIG, "learning_starts": 50, "batch_size": 16, "buffer_size": 1000, "qf_arch": [32, 32]}
+    train_agent("crossq", out, wm_path, config=config, timesteps=120, device="cpu", progress_bar=False)
+    agent = load_agent(out, which="last")
+    model = agent.policy
+    assert not hasattr(model, "critic_target") and model.policy_delay == 3
+    assert any(isinstance(layer, BatchRenorm1d) for layer in model.critic.modules())
+    optimizers = (model.actor.optimizer, model.critic.optimizer)
+    assert all(optimizer.defaults["betas"] == (0.5, 0.999) for optimizer in optimizers)
+    statistics = {name: value.clone() for name, value in model.policy.named_buffers()}
+    # learnt in training and saved with the model
+    assert any(name.endswith("ra_mean") and value.abs().sum() > 0 for name, value in statistics.items())
+    first = evaluate_agent(out, which="last", episodes=1, workers=0, max_episode_steps=30).returns
+    again = evaluate_agent(out, which="last", episodes=1, workers=0, max_episode_steps=30).returns
+    obs = np.random.default_rng(0).normal(size=(4, 288)).astype(np.float32)
+    agent.predict(obs)
+    after = dict(model.policy.named_buffers())
+    assert all(torch.equal(value, after[name]) for name, value in statistics.items())
+    np.testing.assert_array_equal(first, again)
 
 
 def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):
@@ -723,12 +750,16 @@ def test_mapped_training_env_feeds_the_world_model_car_racing_actions(action_map
     venv.close()
 
 
-def test_tqc_tuned_is_sac_tuned_with_distributional_critics():
-    sac, tqc = load_config("sac", "sac_tuned"), load_config("tqc", "tqc_tuned")
-    shared = {f.name for f in dataclasses.fields(sac)} & {f.name for f in dataclasses.fields(tqc)}
-    differing = {name for name in shared if getattr(sac, name) != getattr(tqc, name)}
-    assert not differing, f"tqc_tuned drifted from sac_tuned in {sorted(differing)}"
-    assert tqc == load_config("tqc", {name: getattr(sac, name) for name in shared})
+@pytest.mark.parametrize(
+    ("algo", "name", "sac_name"), [("tqc", "tqc_tuned", "sac_tuned"), ("crossq", "crossq_nstep3", "sac_nstep3")]
+)
+def test_a_recipe_for_another_algorithm_keeps_every_setting_of_its_sac_recipe(algo, name, sac_name):
+    """tqc_tuned is sac_tuned with distributional critics; crossq_nstep3 is sac_nstep3 without target critics."""
+    sac, other = load_config("sac", sac_name), load_config(algo, name)
+    shared = {f.name for f in dataclasses.fields(sac)} & {f.name for f in dataclasses.fields(other)}
+    differing = {setting for setting in shared if getattr(sac, setting) != getattr(other, setting)}
+    assert not differing, f"{name} drifted from {sac_name} in {sorted(differing)}"
+    assert other == load_config(algo, {setting: getattr(sac, setting) for setting in shared})
 
 
 def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sb3_contrib import TQC
+from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import DDPG, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.utils import LinearSchedule
@@ -126,14 +126,13 @@ def _check_gradient_steps(gradient_steps: int) -> None:
         raise UserError(f"gradient_steps must be >= 1, or -1 (one per transition), got {gradient_steps}")
 
 
-def _replay_kwargs(config: DDPGConfig | OffPolicyConfig) -> dict[str, Any]:
-    """The constructor arguments every off-policy algorithm (DDPG, SAC, TQC) takes from its config."""
+def _replay_kwargs(config: DDPGConfig | MaxEntropyConfig) -> dict[str, Any]:
+    """The constructor arguments every off-policy algorithm (DDPG, SAC, TQC, CrossQ) takes from its config."""
     return {
         "learning_rate": learning_rate(config),
         "buffer_size": config.buffer_size,
         "learning_starts": config.learning_starts,
         "batch_size": config.batch_size,
-        "tau": config.tau,
         "gamma": config.gamma,
         "train_freq": config.train_freq,
         "gradient_steps": config.gradient_steps,
@@ -227,14 +226,16 @@ def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
     return {
         "policy": PaperDDPGPolicy,
         **_replay_kwargs(config),
+        "tau": config.tau,
         "action_noise": noise,
         "policy_kwargs": policy_kwargs,
     }
 
 
 @dataclass
-class OffPolicyConfig(SB3AgentConfig):
-    """SAC and TQC (not in the paper): SB3's defaults, with the paper's 512 features layer in front of both heads."""
+class MaxEntropyConfig(SB3AgentConfig):
+    """What SAC, TQC and CrossQ share (not in the paper): SB3's defaults, with the paper's 512 features layer in
+    front of the heads."""
 
     timesteps: Positive[int] = 500_000
     """Total env steps (DDPG's budget in the paper)."""
@@ -246,8 +247,6 @@ class OffPolicyConfig(SB3AgentConfig):
     """Minibatch per gradient step (SB3's default)."""
     learning_starts: NonNegative[int] = 5_000
     """Random-action steps before learning starts."""
-    tau: Probability = 0.005
-    """Target networks' soft-update rate."""
     train_freq: Positive[int] = 1
     """Update every this many steps of every env."""
     gradient_steps: int = 1
@@ -281,6 +280,14 @@ class OffPolicyConfig(SB3AgentConfig):
 
 
 @dataclass
+class OffPolicyConfig(MaxEntropyConfig):
+    """SAC: the shared settings and the target critics' update rate."""
+
+    tau: Probability = 0.005
+    """Target networks' soft-update rate."""
+
+
+@dataclass
 class TQCConfig(OffPolicyConfig):
     """TQC (sb3-contrib): SAC with distributional critics whose top quantiles are dropped."""
 
@@ -292,12 +299,32 @@ class TQCConfig(OffPolicyConfig):
     """Quantiles dropped per critic to curb overestimation."""
 
 
-def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[str, Any]:
-    """SAC's (and TQC's) constructor arguments: the 512 features layer, then SB3's heads."""
+@dataclass
+class CrossQConfig(MaxEntropyConfig):
+    """CrossQ (sb3-contrib): SAC without target critics, whose actor and critics normalise their layers' inputs
+    (batch renormalisation), the critic's batch joining the current and the next transitions."""
+
+    learning_rate: Positive[float] = 1e-3
+    """Adam learning rate of actor, critics and entropy coefficient (sb3-contrib's CrossQ default)."""
+    qf_arch: list[Positive[int]] = field(default_factory=lambda: [1024, 1024])
+    """Critic hidden layers after the features layer (sb3-contrib's default; CrossQ's authors found wide critics
+    better, at a cost per gradient step)."""
+    policy_delay: Positive[int] = 3
+    """Update the actor (and the entropy coefficient) once every this many critic updates."""
+    batch_norm_momentum: Probability = 0.01
+    """Rate at which the normalisation's running statistics follow each batch's."""
+    renorm_warmup_steps: NonNegative[int] = 100_000
+    """Gradient steps over which batch renormalisation's correction limits open up from plain batch norm."""
+    adam_beta1: Probability = 0.5
+    """Adam's first-moment decay (CrossQ's authors': 0.5; torch's default 0.9)."""
+
+
+def _max_entropy_kwargs(config: MaxEntropyConfig, pixels: bool) -> dict[str, Any]:
+    """The constructor arguments SAC, TQC and CrossQ take alike: the 512 features layer, then SB3's heads."""
     policy_kwargs = _shared_policy_kwargs(config, pixels, adam_eps=1e-8)
     policy_kwargs["net_arch"] = {"pi": list(config.pi_arch), "qf": list(config.qf_arch)}
     ent_coef: str | float = config.ent_coef if config.ent_coef.startswith("auto") else float(config.ent_coef)
-    kwargs = {
+    return {
         "policy": "CnnPolicy" if pixels else "MlpPolicy",
         **_replay_kwargs(config),
         "ent_coef": ent_coef,
@@ -306,9 +333,24 @@ def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[s
         "sde_sample_freq": config.sde_sample_freq,
         "policy_kwargs": policy_kwargs,
     }
+
+
+def off_policy_kwargs(config: OffPolicyConfig, env: Any, pixels: bool) -> dict[str, Any]:
+    """SAC's (and TQC's) constructor arguments."""
+    kwargs = {**_max_entropy_kwargs(config, pixels), "tau": config.tau}
     if isinstance(config, TQCConfig):
-        policy_kwargs.update(n_quantiles=config.n_quantiles, n_critics=config.n_critics)
+        kwargs["policy_kwargs"].update(n_quantiles=config.n_quantiles, n_critics=config.n_critics)
         kwargs["top_quantiles_to_drop_per_net"] = config.top_quantiles_to_drop_per_net
+    return kwargs
+
+
+def crossq_kwargs(config: CrossQConfig, env: Any, pixels: bool) -> dict[str, Any]:
+    """CrossQ's constructor arguments. Its one policy class takes the CNN as its features extractor on pixels."""
+    kwargs = {**_max_entropy_kwargs(config, pixels), "policy": "MlpPolicy", "policy_delay": config.policy_delay}
+    kwargs["policy_kwargs"]["optimizer_kwargs"]["betas"] = (config.adam_beta1, 0.999)
+    kwargs["policy_kwargs"].update(
+        batch_norm_momentum=config.batch_norm_momentum, renorm_warmup_steps=config.renorm_warmup_steps
+    )
     return kwargs
 
 
@@ -337,5 +379,6 @@ SB3_ALGORITHMS: dict[str, SB3Algorithm] = {
         SB3Algorithm("ddpg", "DDPG", DDPG, DDPGConfig, ddpg_kwargs),
         SB3Algorithm("sac", "SAC", SAC, OffPolicyConfig, off_policy_kwargs),
         SB3Algorithm("tqc", "TQC", TQC, TQCConfig, off_policy_kwargs),
+        SB3Algorithm("crossq", "CrossQ", CrossQ, CrossQConfig, crossq_kwargs),
     )
 }

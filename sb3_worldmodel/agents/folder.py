@@ -12,7 +12,7 @@ The agent folder that ``sb3-wm train`` writes, and :func:`load_agent`, which reb
                         obs_stats_<timesteps>.npz), kept for the final selection and after it (SB3)
     best_candidate.npz  best single candidate of any generation, on its generation's tracks (CMA-ES)
     es_state.pkl        pickled CMA-ES state, for resuming (CMA-ES)
-    replay_buffer.pkl   with save_replay_buffer: the replay buffer of the last checkpoint (DDPG, SAC, TQC)
+    replay_buffer.pkl   with save_replay_buffer: the replay buffer of the last checkpoint (off-policy)
     vec_normalize.pkl   with normalize_reward / normalize_obs: the pickled VecNormalize, for resuming (SB3)
     obs_stats.npz       with normalize_obs: the observation scaling of model.zip; best_obs_stats.npz, of
                         best_model.zip (SB3)

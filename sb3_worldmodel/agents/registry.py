@@ -169,7 +169,7 @@ def acting_objects(algo: str, config: AgentConfig, observation_space: Any, actio
         policy = entry.sb3_class.policy_aliases[policy]
     policy_kwargs = dict(kwargs["policy_kwargs"])
     if issubclass(entry.sb3_class, OffPolicyAlgorithm) and "use_sde" in kwargs:
-        # SAC and TQC hand gSDE to their policy inside policy_kwargs (PPO passes it apart), so the saved
+        # SAC, TQC and CrossQ hand gSDE to their policy inside policy_kwargs (PPO passes it apart), so the saved
         # policy_kwargs hold it and the actor's layers depend on it
         policy_kwargs["use_sde"] = kwargs["use_sde"]
     return {
