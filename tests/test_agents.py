@@ -751,15 +751,17 @@ def test_mapped_training_env_feeds_the_world_model_car_racing_actions(action_map
 
 
 @pytest.mark.parametrize(
-    ("algo", "name", "sac_name"), [("tqc", "tqc_tuned", "sac_tuned"), ("crossq", "crossq_nstep3", "sac_nstep3")]
+    ("algo", "name", "sac_name", "own"),
+    [("tqc", "tqc_tuned", "sac_tuned", {}), ("crossq", "crossq_nstep3", "sac_nstep3", {"policy_delay": 1})],
 )
-def test_a_recipe_for_another_algorithm_keeps_every_setting_of_its_sac_recipe(algo, name, sac_name):
-    """tqc_tuned is sac_tuned with distributional critics; crossq_nstep3 is sac_nstep3 without target critics."""
+def test_a_recipe_for_another_algorithm_keeps_every_setting_of_its_sac_recipe(algo, name, sac_name, own):
+    """tqc_tuned is sac_tuned with distributional critics; crossq_nstep3 is sac_nstep3 without target critics, its
+    actor updated at every gradient step as SAC's is."""
     sac, other = load_config("sac", sac_name), load_config(algo, name)
     shared = {f.name for f in dataclasses.fields(sac)} & {f.name for f in dataclasses.fields(other)}
     differing = {setting for setting in shared if getattr(sac, setting) != getattr(other, setting)}
     assert not differing, f"{name} drifted from {sac_name} in {sorted(differing)}"
-    assert other == load_config(algo, {setting: getattr(sac, setting) for setting in shared})
+    assert other == load_config(algo, {**{setting: getattr(sac, setting) for setting in shared}, **own})
 
 
 def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():
