@@ -44,6 +44,8 @@ def test_bench_train_section_reports_ppo_against_the_env_and_gradient_step_costs
         "DDPG, fused_adam false",
         "SAC",
         "TQC",
+        "CrossQ (critics 1024, 1024)",
+        "CrossQ, qf_arch [256, 256] (SAC's critics)",
     ]
     assert all(row.value > 0 for row in report.rows)
     assert "of the env + world model" in report.rows[1].note
