@@ -651,13 +651,12 @@ def test_crossq_has_no_target_critics_and_acts_with_its_normalisation_statistics
     statistics = {name: value.clone() for name, value in model.policy.named_buffers()}
     # learnt in training and saved with the model
     assert any(name.endswith("ra_mean") and value.abs().sum() > 0 for name, value in statistics.items())
-    first = evaluate_agent(out, which="last", episodes=1, workers=0, max_episode_steps=30).returns
-    again = evaluate_agent(out, which="last", episodes=1, workers=0, max_episode_steps=30).returns
-    obs = np.random.default_rng(0).normal(size=(4, 288)).astype(np.float32)
-    agent.predict(obs)
+    # the loaded agent itself plays (in this process), then acts on a batch: neither moves the statistics
+    first = evaluate_agent(agent, episodes=1, workers=0, max_episode_steps=30).returns
+    agent.predict(np.random.default_rng(0).normal(size=(4, 288)).astype(np.float32))
     after = dict(model.policy.named_buffers())
     assert all(torch.equal(value, after[name]) for name, value in statistics.items())
-    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(first, evaluate_agent(agent, episodes=1, workers=0, max_episode_steps=30).returns)
 
 
 def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):
