@@ -659,6 +659,26 @@ def test_crossq_has_no_target_critics_and_acts_with_its_normalisation_statistics
     np.testing.assert_array_equal(first, evaluate_agent(agent, episodes=1, workers=0, max_episode_steps=30).returns)
 
 
+def test_a_resumed_crossq_run_keeps_counting_its_normalisation_steps(wm_path, tmp_path):
+    # batch renormalisation leaves its warm-up after a number of steps that its layers count in buffers: a resume
+    # that rebuilt them would restart the warm-up
+    config = {**SB3_TEST_CONFIG, "learning_starts": 20, "batch_size": 16, "buffer_size": 1000, "qf_arch": [32, 32]}
+    config |= {"save_replay_buffer": True, "eval_every": 40}
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    train_agent("crossq", whole, wm_path, config=config, timesteps=80, device="cpu", progress_bar=False)
+    train_agent("crossq", resumed, wm_path, config=config, timesteps=40, device="cpu", progress_bar=False)
+    halfway = _normalisation_steps(resumed)
+    train_agent("crossq", resumed, wm_path, config=config, timesteps=80, device="cpu", progress_bar=False)
+    at_the_end = _normalisation_steps(resumed)
+    assert halfway and all(0 < before < after for before, after in zip(halfway, at_the_end, strict=True))
+    assert at_the_end == _normalisation_steps(whole)
+
+
+def _normalisation_steps(out: Path) -> list[int]:
+    buffers = load_agent(out, which="last").policy.policy.named_buffers()
+    return [int(value) for name, value in buffers if name.endswith(".steps")]
+
+
 def test_off_policy_run_resumes_with_its_saved_replay_buffer(wm_path, tmp_path):
     from stable_baselines3.common.save_util import load_from_pkl
 
