@@ -420,7 +420,7 @@ def _evaluate(args: argparse.Namespace) -> None:
             workers=args.workers,
             video_dir=args.video,
             video_episodes=args.video_episodes,
-            deterministic=not args.stochastic,
+            deterministic=args.deterministic,
             out=args.out,
             which=args.which,
             max_episode_steps=args.max_steps,
@@ -462,7 +462,22 @@ def _register_evaluate(parser: argparse.ArgumentParser) -> None:
         default=_default(evaluate_folder, "video_episodes"),
         help="episodes to film with --video",
     )
-    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of acting deterministically")
+    acting = parser.add_mutually_exclusive_group()
+    acting.add_argument(
+        "--stochastic",
+        dest="deterministic",
+        action="store_false",
+        default=None,
+        help="sample actions (seeded per episode); default: as the agent's config says (`deterministic`, true "
+        "unless set)",
+    )
+    acting.add_argument(
+        "--deterministic",
+        dest="deterministic",
+        action="store_true",
+        default=None,
+        help="act with the mean action, whatever the agent's config says",
+    )
     parser.add_argument("--out", metavar="FILE", help="results JSON; None: AGENT_DIR/eval.json")
     parser.add_argument(
         "--which",

@@ -102,7 +102,7 @@ def evaluate_agent(
     seed: int = EVAL_SEED,
     seeds: Sequence[int] | None = None,
     workers: int | None = 0,
-    deterministic: bool = True,
+    deterministic: bool | None = None,
     which: str = "best",
     max_episode_steps: int | None = None,
     backend: BackendConfig | None = None,
@@ -117,7 +117,8 @@ def evaluate_agent(
     :param seed: first episode seed (1_000_000: disjoint from training, selection and collection seeds)
     :param seeds: explicit episode seeds
     :param workers: worker processes (0: in-process; None: one per core)
-    :param deterministic: act deterministically (False: sample actions; seeded per episode)
+    :param deterministic: act with the mean action (False: sample actions, seeded per episode; None: as the agent
+        was trained to act, its config's ``deterministic``)
     :param which: model of an agent folder: "best" or "last"
     :param max_episode_steps: cut episodes after this many steps (None: CarRacing's 1000)
     :param backend: where the episodes run (None: local processes); with Ray, ``workers`` None is one actor
@@ -133,6 +134,8 @@ def evaluate_agent(
         workers = default_workers(len(seeds)) if workers is None else workers
     if not isinstance(agent, Agent):
         agent = load_agent(agent, which)  # in the parent too: clear errors and the world-model hash check
+    if deterministic is None:
+        deterministic = agent.deterministic
     source: Agent | AgentSpec = agent
     if backend.name != "process" or workers > 0:
         if agent.agent_dir is None or agent.which not in ("best", "last"):
@@ -206,7 +209,7 @@ def evaluate_folder(
     workers: int | None = None,
     video_dir: str | os.PathLike | None = None,
     video_episodes: int = 1,
-    deterministic: bool = True,
+    deterministic: bool | None = None,
     out: str | os.PathLike | None = None,
     which: str = "best",
     max_episode_steps: int | None = None,
@@ -217,6 +220,7 @@ def evaluate_folder(
     ``sb3-wm evaluate``: evaluate an agent folder, write the per-episode returns to JSON (atomically) and
     optionally videos of the first episodes.
 
+    :param deterministic: act with the mean action; None: as the agent was trained to act (:func:`evaluate_agent`)
     :param out: JSON file (default ``agent_dir/eval.json``)
     :param video_dir: write mp4s of the first ``video_episodes`` episodes there
     :param backend: where the episodes run (None: local processes); videos are always recorded in this process
@@ -233,6 +237,8 @@ def evaluate_folder(
     if video_dir is not None and video_episodes:
         check_output_dir(video_dir, f"--video '{video_dir}'")
     agent = load_agent(agent_dir, which)
+    if deterministic is None:
+        deterministic = agent.deterministic
     identity = {
         "agent_dir": str(Path(agent_dir).resolve()),
         "which": which,

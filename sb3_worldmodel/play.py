@@ -215,12 +215,13 @@ def play_episode(
     seed: int = EVAL_SEED,
     on_frame: Callable[[np.ndarray], None] | None = None,
     max_episode_steps: int | None = None,
-    deterministic: bool = True,
+    deterministic: bool | None = None,
     trace: list[TraceRow] | None = None,
 ) -> tuple[float, int]:
     """
     Play one episode of ``agent`` from ``reset(seed=seed)``, calling ``on_frame`` with each side-by-side picture.
 
+    :param deterministic: act with the mean action; None: as the agent was trained to act (its ``deterministic``)
     :param trace: filled with a :class:`TraceRow` per env frame
     :return: (return, length), the same as an evaluation episode on that seed
     """
@@ -236,7 +237,8 @@ def play_episode(
 
     try:
         with like_a_worker():
-            return run_episode(agent, env, seed, deterministic, on_step=None if on_frame is None else picture)
+            acting = agent.deterministic if deterministic is None else deterministic
+            return run_episode(agent, env, seed, acting, on_step=None if on_frame is None else picture)
     finally:
         env.close()
 

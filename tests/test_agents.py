@@ -720,6 +720,31 @@ def test_how_often_the_checks_run_leaves_the_training_run_alone(wm_path, tmp_pat
     assert weights[0] == weights[1]
 
 
+def test_an_agent_that_acts_by_sampling_is_selected_and_evaluated_by_sampling(wm_path, tmp_path):
+    out = tmp_path / "sac"
+    config = {**SB3_TEST_CONFIG, "learning_starts": 20, "batch_size": 16, "buffer_size": 1000, "eval_every": 40}
+    config.update(deterministic=False, final_selection_episodes=2, final_selection_top=1, max_episode_steps=200)
+    train_agent("sac", out, wm_path, config=config, timesteps=80, device="cpu", progress_bar=False)
+    on_selection = {"seeds": [900_000, 900_001], "which": "last", "workers": 0, "max_episode_steps": 200}
+    last_check = float(_episodes(out / "selection.csv")[-1]["mean"])
+    sampled = evaluate_agent(out, deterministic=False, **on_selection)
+    mean_action = evaluate_agent(out, deterministic=True, **on_selection)
+    assert np.mean(sampled.returns) == pytest.approx(last_check) != pytest.approx(np.mean(mean_action.returns))
+    final = _episodes(out / "final_selection.csv")[0]
+    again = evaluate_agent(out, seeds=[900_002, 900_003], workers=0, deterministic=False, max_episode_steps=200)
+    assert np.mean(again.returns) == pytest.approx(float(final["final_mean"]))
+
+    # evaluate acts as the agent was selected unless told otherwise
+    default = evaluate_agent(out, **on_selection)
+    assert default.returns == sampled.returns and not default.deterministic and not load_agent(out).deterministic
+    # an agent folder from before the setting acts with its mean action
+    info = json.loads((out / "agent.json").read_text())
+    del info["config"]["deterministic"]
+    (out / "agent.json").write_text(json.dumps(info))
+    older = evaluate_agent(out, **on_selection)
+    assert older.returns == mean_action.returns and older.deterministic
+
+
 def test_clip_brake_actions_map_the_agent_box_to_car_racing():
     from sb3_worldmodel.envs import clip_brake_actions
 

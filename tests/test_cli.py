@@ -94,3 +94,12 @@ def test_a_command_builds_its_own_flags_and_only_the_one_help_of_the_others():
     flags = {name: {a.dest for a in sub._actions} for name, sub in action.choices.items()}
     assert {"episodes", "workers"} <= flags["evaluate"] and flags["train"] == {"help"}
     assert set(flags) == set(subparsers())  # every command is still listed, with its help
+
+
+def test_evaluate_acts_as_the_agent_says_unless_a_flag_says_otherwise(capsys):
+    evaluate = subparsers()["evaluate"]
+    flags = ([], ["--stochastic"], ["--deterministic"])
+    assert [evaluate.parse_args(["run", *given]).deterministic for given in flags] == [None, False, True]
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(["run", "--stochastic", "--deterministic"])
+    assert "not allowed with argument" in capsys.readouterr().err

@@ -80,6 +80,11 @@ class SB3AgentConfig(AgentConfig):
     """Env steps per decision: each action is applied this many times and the rewards summed, in training,
     selection and evaluation alike (the world model still reads every frame). Timesteps count decisions;
     ``env_frames`` in agent.json counts frames."""
+    deterministic: bool = True
+    """Act with the policy's mean action (SB3's ``deterministic=True``). false: the agent acts by sampling from its
+    policy, seeded per episode, in model selection, the final selection and by default in ``evaluate`` and
+    ``play``, so that the sampling is chosen on the selection seeds, not the evaluation seeds. Training always
+    samples."""
     action_map: str = "env"
     """The agent's action space: "env" (CarRacing's own box; a squashed policy, as SAC's, TQC's and DDPG's, rescales
     to it and so brakes at 0.5 at its centre), "clip_brake" ([-1, 1]^3 with gas = (a + 1) / 2 and

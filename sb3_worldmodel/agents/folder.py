@@ -235,6 +235,11 @@ class Agent:
         return self.info["algo"]
 
     @property
+    def deterministic(self) -> bool:
+        """Whether the agent acts with its mean action: its config's ``deterministic`` (True where it has none)."""
+        return bool(self.info.get("config", {}).get("deterministic", True))
+
+    @property
     def obs_mode(self) -> str:
         """ "world_model" or "pixels"."""
         return self.info["obs"]

@@ -438,7 +438,7 @@ class ModelSelectionCallback(BaseCallback):
         else:
             source = AgentSpec(str(self.agent_dir), "last", max_episode_steps=steps)
         with make_runner(source, self.config.eval_workers, steps) as runner:
-            returns, lengths = runner.run(self.seeds)
+            returns, lengths = runner.run(self.seeds, self.config.deterministic)
         self.eval_frames += int(lengths.sum())
         mean = float(returns.mean())
         improved = mean > self.best_score
@@ -500,7 +500,7 @@ class ModelSelectionCallback(BaseCallback):
                 continue
             spec = AgentSpec(str(self.agent_dir), candidate=timesteps, max_episode_steps=config.max_episode_steps)
             with make_runner(spec, config.eval_workers) as runner:
-                returns, lengths = runner.run(seeds)
+                returns, lengths = runner.run(seeds, config.deterministic)
             self.eval_frames += int(lengths.sum())
             check = self._checks[timesteps]
             mean = (check * config.eval_episodes + float(returns.sum())) / (config.eval_episodes + len(seeds))
