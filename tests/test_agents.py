@@ -818,6 +818,11 @@ def test_sac_nstep3_is_sac_repeat2_with_three_step_returns_for_longer():
     assert nstep3 == dataclasses.replace(repeat2, n_steps=3, timesteps=150_000), "drifted from sac_repeat2"
 
 
+def test_sac_sampled_is_sac_nstep3_acting_by_sampling():
+    nstep3, sampled = load_config("sac", "sac_nstep3"), load_config("sac", "sac_sampled")
+    assert sampled == dataclasses.replace(nstep3, deterministic=False), "drifted from sac_nstep3"
+
+
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
     tuned = load_config("sac", "sac_tuned")
     assert tuned.action_map == "clip_brake" and tuned.no_progress_penalty > 0 and tuned.gradient_steps == 2
