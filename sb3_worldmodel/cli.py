@@ -409,6 +409,26 @@ def _register_dream(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=positive_int, default=_default(write_dream_video, "fps"), help="video fps")
 
 
+def _add_acting_flags(parser: argparse.ArgumentParser) -> None:
+    """--stochastic | --deterministic into ``args.deterministic`` (None: as the agent's config says)."""
+    acting = parser.add_mutually_exclusive_group()
+    acting.add_argument(
+        "--stochastic",
+        dest="deterministic",
+        action="store_false",
+        default=None,
+        help="sample actions (seeded per episode); default: as the agent's config says (`deterministic`, true "
+        "unless set)",
+    )
+    acting.add_argument(
+        "--deterministic",
+        dest="deterministic",
+        action="store_true",
+        default=None,
+        help="act with the mean action, whatever the agent's config says",
+    )
+
+
 def _evaluate(args: argparse.Namespace) -> None:
     from sb3_worldmodel.evaluate import compare_with_record, evaluate_folder
 
@@ -462,22 +482,7 @@ def _register_evaluate(parser: argparse.ArgumentParser) -> None:
         default=_default(evaluate_folder, "video_episodes"),
         help="episodes to film with --video",
     )
-    acting = parser.add_mutually_exclusive_group()
-    acting.add_argument(
-        "--stochastic",
-        dest="deterministic",
-        action="store_false",
-        default=None,
-        help="sample actions (seeded per episode); default: as the agent's config says (`deterministic`, true "
-        "unless set)",
-    )
-    acting.add_argument(
-        "--deterministic",
-        dest="deterministic",
-        action="store_true",
-        default=None,
-        help="act with the mean action, whatever the agent's config says",
-    )
+    _add_acting_flags(parser)
     parser.add_argument("--out", metavar="FILE", help="results JSON; None: AGENT_DIR/eval.json")
     parser.add_argument(
         "--which",
@@ -503,6 +508,7 @@ def _play(args: argparse.Namespace) -> None:
             which=args.which,
             max_episode_steps=args.max_steps,
             trace=args.trace,
+            deterministic=args.deterministic,
         )
     print(f"{args.agent_dir} on seed {result.seed}: return {result.episode_return:.1f} in {result.length} steps")
     if result.video is not None:
@@ -551,6 +557,7 @@ def _register_play(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-steps", type=positive_int, metavar="T", help="cut the episode after T steps; None: CarRacing's 1000"
     )
+    _add_acting_flags(parser)
 
 
 # --- collect / train-vae / train-mdrnn -------------------------------------------------------------------------

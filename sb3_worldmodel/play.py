@@ -304,6 +304,7 @@ def play(
     max_episode_steps: int | None = None,
     fps: int = 50,
     trace: str | os.PathLike | None = None,
+    deterministic: bool | None = None,
 ) -> PlayResult:
     """
     ``sb3-wm play``: one episode as a side-by-side video file (.mp4 or .gif), or in a window without ``video``
@@ -316,6 +317,7 @@ def play(
     :param max_episode_steps: cut the episode after this many steps (None: CarRacing's 1000)
     :param fps: frames per second of the video (CarRacing runs at 50)
     :param trace: also write the episode frame by frame to this .csv file (:class:`TraceRow`'s columns)
+    :param deterministic: act with the mean action; None: as the agent was trained to act (its ``deterministic``)
     :raises UserError: a bad agent folder, video suffix or output path, or no display for a window
     """
     if not isinstance(agent, Agent):
@@ -326,11 +328,11 @@ def play(
     rows: list[TraceRow] | None = None if trace is None else []
     if video is None:
         if trace is None:
-            return _play_in_window(agent, seed, max_episode_steps, fps)
-        episode_return, length = play_episode(agent, seed, None, max_episode_steps, trace=rows)
+            return _play_in_window(agent, seed, max_episode_steps, fps, deterministic)
+        episode_return, length = play_episode(agent, seed, None, max_episode_steps, deterministic, rows)
         result = PlayResult(seed, episode_return, length, None, 0)
     else:
-        result = _play_to_file(agent, Path(video), seed, max_episode_steps, fps, rows)
+        result = _play_to_file(agent, Path(video), seed, max_episode_steps, fps, rows, deterministic)
     if trace_path is not None:
         write_trace(trace_path, rows)
         result.trace, result.standstill = trace_path, longest_standstill(rows)
@@ -345,7 +347,13 @@ def _check_trace_path(trace: str | os.PathLike) -> Path:
 
 
 def _play_to_file(
-    agent: Agent, path: Path, seed: int, max_episode_steps: int | None, fps: int, rows: list[TraceRow] | None
+    agent: Agent,
+    path: Path,
+    seed: int,
+    max_episode_steps: int | None,
+    fps: int,
+    rows: list[TraceRow] | None,
+    deterministic: bool | None,
 ) -> PlayResult:
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise UserError(f"--video '{path}': give a .mp4 or .gif file name")
@@ -356,7 +364,7 @@ def _play_to_file(
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = VideoFile(path, fps)
     try:
-        episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps, trace=rows)
+        episode_return, length = play_episode(agent, seed, writer.add, max_episode_steps, deterministic, rows)
     except BaseException:
         writer.discard()
         raise
@@ -364,7 +372,9 @@ def _play_to_file(
     return PlayResult(seed, episode_return, length, path, writer.count)
 
 
-def _play_in_window(agent: Agent, seed: int, max_episode_steps: int | None, fps: int) -> PlayResult:
+def _play_in_window(
+    agent: Agent, seed: int, max_episode_steps: int | None, fps: int, deterministic: bool | None
+) -> PlayResult:
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise UserError("play: no display to open a window on; write a video instead with --video FILE.mp4")
     import pygame
@@ -386,7 +396,7 @@ def _play_in_window(agent: Agent, seed: int, max_episode_steps: int | None, fps:
         frames += 1
 
     try:
-        episode_return, length = play_episode(agent, seed, show, max_episode_steps)
+        episode_return, length = play_episode(agent, seed, show, max_episode_steps, deterministic)
     finally:
         pygame.quit()
     return PlayResult(seed, episode_return, length, None, frames)

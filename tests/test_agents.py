@@ -31,6 +31,7 @@ from sb3_worldmodel.data.preprocessing import Preprocessing
 from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
+from sb3_worldmodel.play import play
 
 TRAIN_DIR = Path(__file__).resolve().parents[1] / "train" / "agents"
 # Short episodes, 2 in-process envs, a selection check every 100 steps on 2 episodes.
@@ -737,6 +738,11 @@ def test_an_agent_that_acts_by_sampling_is_selected_and_evaluated_by_sampling(wm
     # evaluate acts as the agent was selected unless told otherwise
     default = evaluate_agent(out, **on_selection)
     assert default.returns == sampled.returns and not default.deterministic and not load_agent(out).deterministic
+    trace = tmp_path / "trace.csv"
+    for acting, result in ((None, sampled), (True, mean_action)):  # and so does play
+        played = play(out, seed=900_000, which="last", max_episode_steps=200, trace=trace, deterministic=acting)
+        assert played.episode_return == pytest.approx(result.returns[0])
+        trace.unlink()
     # an agent folder from before the setting acts with its mean action
     info = json.loads((out / "agent.json").read_text())
     del info["config"]["deterministic"]

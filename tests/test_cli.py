@@ -96,10 +96,11 @@ def test_a_command_builds_its_own_flags_and_only_the_one_help_of_the_others():
     assert set(flags) == set(subparsers())  # every command is still listed, with its help
 
 
-def test_evaluate_acts_as_the_agent_says_unless_a_flag_says_otherwise(capsys):
-    evaluate = subparsers()["evaluate"]
+@pytest.mark.parametrize("command", ["evaluate", "play"])
+def test_evaluate_and_play_act_as_the_agent_says_unless_a_flag_says_otherwise(command, capsys):
+    parser = subparsers()[command]
     flags = ([], ["--stochastic"], ["--deterministic"])
-    assert [evaluate.parse_args(["run", *given]).deterministic for given in flags] == [None, False, True]
+    assert [parser.parse_args(["run", *given]).deterministic for given in flags] == [None, False, True]
     with pytest.raises(SystemExit):
-        evaluate.parse_args(["run", "--stochastic", "--deterministic"])
+        parser.parse_args(["run", "--stochastic", "--deterministic"])
     assert "not allowed with argument" in capsys.readouterr().err
