@@ -134,8 +134,7 @@ def evaluate_agent(
         workers = default_workers(len(seeds)) if workers is None else workers
     if not isinstance(agent, Agent):
         agent = load_agent(agent, which)  # in the parent too: clear errors and the world-model hash check
-    if deterministic is None:
-        deterministic = agent.deterministic
+    deterministic = agent.acts_deterministically(deterministic)
     source: Agent | AgentSpec = agent
     if backend.name != "process" or workers > 0:
         if agent.agent_dir is None or agent.which not in ("best", "last"):
@@ -237,8 +236,7 @@ def evaluate_folder(
     if video_dir is not None and video_episodes:
         check_output_dir(video_dir, f"--video '{video_dir}'")
     agent = load_agent(agent_dir, which)
-    if deterministic is None:
-        deterministic = agent.deterministic
+    deterministic = agent.acts_deterministically(deterministic)
     identity = {
         "agent_dir": str(Path(agent_dir).resolve()),
         "which": which,

@@ -237,7 +237,7 @@ def play_episode(
 
     try:
         with like_a_worker():
-            acting = agent.deterministic if deterministic is None else deterministic
+            acting = agent.acts_deterministically(deterministic)
             return run_episode(agent, env, seed, acting, on_step=None if on_frame is None else picture)
     finally:
         env.close()

@@ -239,6 +239,10 @@ class Agent:
         """Whether the agent acts with its mean action: its config's ``deterministic`` (True where it has none)."""
         return bool(self.info.get("config", {}).get("deterministic", True))
 
+    def acts_deterministically(self, deterministic: bool | None = None) -> bool:
+        """``deterministic`` where given (a command-line override), else the agent's own :attr:`deterministic`."""
+        return self.deterministic if deterministic is None else deterministic
+
     @property
     def obs_mode(self) -> str:
         """ "world_model" or "pixels"."""
