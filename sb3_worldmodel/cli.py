@@ -593,6 +593,7 @@ def _collect(args: argparse.Namespace) -> None:
         workers=args.workers,
         policy=args.policy,
         noise=args.noise,
+        deterministic=args.deterministic,
         max_steps=args.max_steps,
         seed=args.seed,
         stock_env=args.stock_env,
@@ -628,7 +629,7 @@ def _register_collect(parser: argparse.ArgumentParser) -> None:
         default=_default(CollectConfig, "policy"),
         metavar="brownian|AGENT_DIR",
         help="brownian: the paper's random agent (a random walk in the action box); or an agent folder "
-        "from `sb3-wm train`, acting deterministically",
+        "from `sb3-wm train`, acting as its config says (see --stochastic)",
     )
     parser.add_argument(
         "--noise",
@@ -637,6 +638,7 @@ def _register_collect(parser: argparse.ArgumentParser) -> None:
         help="brownian: std of each random-walk step (None: sqrt(1/50)); agent: std of Gaussian noise added to "
         "its actions (None: 0)",
     )
+    _add_acting_flags(parser)
     parser.add_argument(
         "--max-steps", type=positive_int, metavar="T", help="cut rollouts after T steps; None: CarRacing's 1000"
     )

@@ -743,6 +743,22 @@ def test_an_agent_that_acts_by_sampling_is_selected_and_evaluated_by_sampling(wm
         played = play(out, seed=900_000, which="last", max_episode_steps=200, trace=trace, deterministic=acting)
         assert played.episode_return == pytest.approx(result.returns[0])
         trace.unlink()
+    # and so does collect: its rollout of a seed is the best model's evaluation episode of that seed
+    from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
+    from sb3_worldmodel.data.rollouts import Rollout, rollout_name
+
+    collected = {}
+    for acting in (None, True):
+        episode = evaluate_agent(out, seeds=[900_000], workers=0, deterministic=acting, max_episode_steps=200)
+        folder = tmp_path / f"rollouts_{acting}"
+        config = CollectConfig(str(folder), 1, 1, str(out), seed=900_000, max_steps=200, progress=False)
+        collect_rollouts(dataclasses.replace(config, deterministic=acting), load_policy=load_agent)
+        collected[acting] = Rollout.load(folder / rollout_name(900_000))
+        assert float(collected[acting].rewards.sum()) == pytest.approx(episode.returns[0], abs=1e-3)
+    assert not np.array_equal(collected[None].actions, collected[True].actions)
+    again_by_mean = dataclasses.replace(config, out=str(tmp_path / "rollouts_None"), deterministic=True)
+    with pytest.raises(UserError, match="acted by sampling, this run's would act with its mean action"):
+        collect_rollouts(again_by_mean, load_policy=load_agent)
     # an agent folder from before the setting acts with its mean action
     info = json.loads((out / "agent.json").read_text())
     del info["config"]["deterministic"]

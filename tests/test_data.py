@@ -248,6 +248,7 @@ def test_bad_collect_input_is_one_line(tmp_path, capsys):
         (["--policy", str(tmp_path / "nope")], "--policy"),
         (["--noise", "-1"], "--noise"),
         (["--rollouts", "0"], "--rollouts"),
+        (["--stochastic"], "--stochastic"),
     ]:
         args = ["collect", "--out", str(tmp_path / "out"), "--rollouts", "1"] + argv
         with pytest.raises(SystemExit) as exit_info:

@@ -51,7 +51,7 @@ from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus, shutd
 from sb3_worldmodel.parallel.lifetime import die_with_parent_if_worker
 
 PolicyLoader = Callable[[str], Any]
-"""Loads an agent folder into something with ``wrap_env(env)`` and SB3's ``predict`` (an
+"""Loads an agent folder into something with ``wrap_env(env)``, SB3's ``predict`` and ``acts_deterministically`` (an
 :class:`~sb3_worldmodel.agents.Agent`): :func:`sb3_worldmodel.agents.load_agent`. Picklable, for the workers."""
 
 
@@ -147,6 +147,9 @@ class CollectConfig:
     """``"brownian"`` (random walk in the action box) or the folder of an agent from ``sb3-wm train``."""
     noise: float | None = None
     """Brownian step std (None: sqrt(1/50)); for an agent, std of Gaussian noise added to its actions (None: 0)."""
+    deterministic: bool | None = None
+    """An agent acts with its mean action (True) or by sampling, seeded per rollout (False); None: as its config says
+    (its ``deterministic``, as ``sb3-wm evaluate`` acts)."""
     max_steps: int | None = None
     """Stop each rollout after this many steps (None: CarRacing's 1000)."""
     seed: int = 0
@@ -209,6 +212,7 @@ class _CollectorSpec:
     out: str
     policy: str
     noise: float
+    deterministic: bool | None
     load_policy: PolicyLoader | None
     max_steps: int | None
     fast: bool
@@ -251,12 +255,15 @@ class _Collector:
         return self.recorder.rollout()
 
     def _agent(self, seed: int) -> Rollout:
+        import torch
+
         rng = np.random.default_rng(seed)
         space = self.env.action_space
         obs, _ = self.env.reset(seed=seed)
+        torch.manual_seed(seed)  # a sampling agent's draws, as evaluate's episodes seed them
         done = False
         while not done:
-            action, _ = self.agent.predict(obs, deterministic=True)
+            action, _ = self.agent.predict(obs, deterministic=self.spec.deterministic)
             if self.spec.noise > 0:
                 action = np.clip(action + rng.normal(0.0, self.spec.noise, np.shape(action)), space.low, space.high)
             obs, _, terminated, truncated, _ = self.env.step(action)
@@ -374,7 +381,7 @@ def _folder_lock(folder: Path) -> Iterator[None]:
         yield
 
 
-def _collection_meta(config: CollectConfig, policy: str, noise: float) -> dict[str, Any]:
+def _collection_meta(config: CollectConfig, policy: str, noise: float, deterministic: bool | None) -> dict[str, Any]:
     from sb3_worldmodel._version import __version__
 
     return {
@@ -383,6 +390,7 @@ def _collection_meta(config: CollectConfig, policy: str, noise: float) -> dict[s
         "preprocessing": dataclasses.asdict(config.preprocessing),
         "policy": policy,
         "noise": noise,
+        "deterministic": deterministic,
         "max_steps": config.max_steps,
         "env": {"id": "CarRacing-v3", "fast": not config.stock_env},
         "package_version": __version__,
@@ -397,6 +405,13 @@ def _check_resumable(folder: Path, meta: dict[str, Any]) -> None:
                 f"--out '{folder}': was collected with {flag} {old.get(key)}, this run asks for {meta[key]}; "
                 "use the same settings to add rollouts, or another --out"
             )
+    # folders from before the setting: agents acted with their mean action
+    acted = None if old.get("policy") == "brownian" else old.get("deterministic", True)
+    if acted != meta["deterministic"]:
+        raise UserError(
+            f"--out '{folder}': its agent acted {_acting(acted)}, this run's would act {_acting(meta['deterministic'])}"
+            "; use the same --stochastic/--deterministic to add rollouts, or another --out"
+        )
     if old.get("preprocessing") != meta["preprocessing"]:
         raise UserError(
             f"--out '{folder}': was collected with preprocessing {old.get('preprocessing')}, "
@@ -404,11 +419,15 @@ def _check_resumable(folder: Path, meta: dict[str, Any]) -> None:
         )
 
 
+def _acting(deterministic: bool | None) -> str:
+    return "with its mean action" if deterministic else "by sampling"
+
+
 def _is_complete(path: Path) -> bool:
     return path.is_file() and zipfile.is_zipfile(path)
 
 
-def _validate_collect(config: CollectConfig, load_policy: PolicyLoader | None) -> tuple[str, float, int]:
+def _validate_collect(config: CollectConfig, load_policy: PolicyLoader | None) -> tuple[str, float, bool | None, int]:
     if config.rollouts <= 0:
         raise UserError(f"--rollouts: must be a positive integer, got {config.rollouts}")
     if config.workers is not None and config.workers <= 0:
@@ -420,14 +439,18 @@ def _validate_collect(config: CollectConfig, load_policy: PolicyLoader | None) -
     if config.noise is not None and not (math.isfinite(config.noise) and config.noise >= 0):
         raise UserError(f"--noise: must be a finite number >= 0, got {config.noise}")
     if config.policy == "brownian":
+        if config.deterministic is not None:
+            raise UserError("--stochastic/--deterministic: tell an agent --policy how to act; brownian has one way")
         policy, noise = "brownian", BROWNIAN_SIGMA if config.noise is None else config.noise
+        deterministic = None
     else:
         agent_dir = resolve_path(config.policy)
         if not agent_dir.is_dir():
             raise UserError(f"--policy '{config.policy}': neither 'brownian' nor an agent folder (or pretrained:NAME)")
         policy, noise = str(agent_dir.resolve()), 0.0 if config.noise is None else config.noise
-        _load_policy(load_policy, policy)  # fail here, with a clear message, rather than in every worker
-    return policy, noise, max(1, config.workers or available_cpus())
+        agent = _load_policy(load_policy, policy)  # fail here, with a clear message, rather than in every worker
+        deterministic = agent.acts_deterministically(config.deterministic)
+    return policy, noise, deterministic, max(1, config.workers or available_cpus())
 
 
 def collect_rollouts(config: CollectConfig, load_policy: PolicyLoader | None = None) -> CollectSummary:
@@ -442,13 +465,13 @@ def collect_rollouts(config: CollectConfig, load_policy: PolicyLoader | None = N
     """
     from tqdm.auto import tqdm
 
-    policy, noise, workers = _validate_collect(config, load_policy)
+    policy, noise, deterministic, workers = _validate_collect(config, load_policy)
     on_ray = config.backend is not None and config.backend.name == "ray"
     if on_ray:
         import sb3_worldmodel.parallel.ray  # noqa: F401  (fails now, with the install hint, if Ray is missing)
     folder = check_output_dir(config.out, f"--out '{config.out}'")
     folder.mkdir(parents=True, exist_ok=True)
-    meta = _collection_meta(config, policy, noise)
+    meta = _collection_meta(config, policy, noise, deterministic)
     with _folder_lock(folder):
         if (folder / META_FILE).exists():
             _check_resumable(folder, meta)
@@ -474,7 +497,14 @@ def collect_rollouts(config: CollectConfig, load_policy: PolicyLoader | None = N
                     todo.append((index, seed))
 
         spec = _CollectorSpec(
-            str(folder), policy, noise, load_policy, config.max_steps, not config.stock_env, meta["preprocessing"]
+            str(folder),
+            policy,
+            noise,
+            deterministic,
+            load_policy,
+            config.max_steps,
+            not config.stock_env,
+            meta["preprocessing"],
         )
         workers = min(workers, max(1, len(todo)))
         frames = size = 0
