@@ -757,7 +757,7 @@ def test_an_agent_that_acts_by_sampling_is_selected_and_evaluated_by_sampling(wm
         assert float(collected[acting].rewards.sum()) == pytest.approx(episode.returns[0], abs=1e-3)
     assert not np.array_equal(collected[None].actions, collected[True].actions)
     again_by_mean = dataclasses.replace(config, out=str(tmp_path / "rollouts_None"), deterministic=True)
-    with pytest.raises(UserError, match="acted by sampling, this run's would act with its mean action"):
+    with pytest.raises(UserError, match="was collected with --deterministic False, this run asks for True"):
         collect_rollouts(again_by_mean, load_policy=load_agent)
     # an agent folder from before the setting acts with its mean action
     info = json.loads((out / "agent.json").read_text())

@@ -280,3 +280,10 @@ def test_collect_with_an_agent(tmp_path, wm_path):
     rollout = Rollout.load(out / rollout_name(0))
     assert rollout.frames.shape == (21, 64, 64, 3) and rollout.actions.shape == (20, 3)
     assert read_manifest(out)[rollout_name(0)]["policy"] == str(agent_dir.resolve())
+    # a folder collected before meta.json recorded how the agent acted (its mean action) still resumes
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta.pop("deterministic") is True
+    (out / "meta.json").write_text(json.dumps(meta))
+    config = CollectConfig(str(out), rollouts=2, workers=1, policy=str(agent_dir), noise=0.1, max_steps=20)
+    summary = collect_rollouts(dataclasses.replace(config, progress=False), load_policy=agents.load_agent)
+    assert (summary.collected, summary.skipped) == (1, 1)

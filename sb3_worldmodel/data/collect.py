@@ -399,28 +399,25 @@ def _collection_meta(config: CollectConfig, policy: str, noise: float, determini
 
 def _check_resumable(folder: Path, meta: dict[str, Any]) -> None:
     old = read_meta(folder)
-    for key, flag in (("policy", "--policy"), ("noise", "--noise"), ("max_steps", "--max-steps")):
+    # folders from before the setting: their agents acted with the mean action
+    old.setdefault("deterministic", None if old.get("policy") == "brownian" else True)
+    flags = (
+        ("policy", "--policy"),
+        ("noise", "--noise"),
+        ("deterministic", "--deterministic"),
+        ("max_steps", "--max-steps"),
+    )
+    for key, flag in flags:
         if old.get(key) != meta[key]:
             raise UserError(
                 f"--out '{folder}': was collected with {flag} {old.get(key)}, this run asks for {meta[key]}; "
                 "use the same settings to add rollouts, or another --out"
             )
-    # folders from before the setting: agents acted with their mean action
-    acted = None if old.get("policy") == "brownian" else old.get("deterministic", True)
-    if acted != meta["deterministic"]:
-        raise UserError(
-            f"--out '{folder}': its agent acted {_acting(acted)}, this run's would act {_acting(meta['deterministic'])}"
-            "; use the same --stochastic/--deterministic to add rollouts, or another --out"
-        )
     if old.get("preprocessing") != meta["preprocessing"]:
         raise UserError(
             f"--out '{folder}': was collected with preprocessing {old.get('preprocessing')}, "
             f"this run uses {meta['preprocessing']}; use another --out"
         )
-
-
-def _acting(deterministic: bool | None) -> str:
-    return "with its mean action" if deterministic else "by sampling"
 
 
 def _is_complete(path: Path) -> bool:
