@@ -20,6 +20,7 @@ from sb3_worldmodel.agents import (
     DecayingOUNoise,
     GaussianActor,
     PPOConfig,
+    SB3AgentConfig,
     StepDecaySchedule,
     load_agent,
     load_config,
@@ -29,6 +30,7 @@ from sb3_worldmodel.agents import (
 from sb3_worldmodel.agents.sb3 import make_training_env
 from sb3_worldmodel.data.preprocessing import Preprocessing
 from sb3_worldmodel.envs import make_raw_env
+from sb3_worldmodel.envs.shaping import SkippedTilePenalty
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
 from sb3_worldmodel.play import play
@@ -280,7 +282,7 @@ def test_no_progress_termination_ends_a_standing_car():
 
 
 def test_skipped_tile_penalty_charges_tiles_left_behind_at_the_end():
-    from sb3_worldmodel.envs.shaping import SkippedTilePenalty, skipped_tiles
+    from sb3_worldmodel.envs.shaping import skipped_tiles
 
     plain = make_raw_env(max_episode_steps=40)
     charged = make_raw_env(max_episode_steps=40, skipped_tile_penalty=5.0)
@@ -303,6 +305,35 @@ def test_skipped_tile_penalty_charges_tiles_left_behind_at_the_end():
     assert rewards["charged"][-1] == pytest.approx(rewards["plain"][-1] - 2 * 5.0)
     with pytest.raises(ValueError, match="penalty must be >= 0"):
         SkippedTilePenalty(plain, -1.0)
+
+
+def test_skipped_tile_charge_at_the_skip_charges_where_the_tile_is_left_behind_and_pays_back():
+    plain = make_raw_env(max_episode_steps=40)
+    charged = make_raw_env(max_episode_steps=40, skipped_tile_penalty=5.0, skipped_tile_charge="skip")
+    for env in (plain, charged):
+        env.reset(seed=3)
+    last_tile = len(charged.unwrapped.road) - 1
+    marks = {  # step -> tiles the contact listener would mark visited before that step
+        5: {last_tile},  # turned round at the start onto the last tile: not a skip of the whole track
+        10: set(range(2, 16)) - {10, 11},  # tiles 10 and 11 left behind
+        20: {10},  # back for one of them
+    }
+    gaps = []
+    for step in range(40):
+        for env in (plain, charged):
+            for tile in env.unwrapped.road:
+                tile.road_visited = tile.road_visited or tile.idx in marks.get(step, ())
+        (_, plain_reward, *_), (_, reward, terminated, truncated, info) = (
+            env.step(np.zeros(3, np.float32)) for env in (plain, charged)
+        )
+        gaps.append(reward - plain_reward)
+    assert gaps[10] == pytest.approx(-2 * 5.0) and gaps[20] == pytest.approx(5.0)
+    assert all(gap == pytest.approx(0.0) for step, gap in enumerate(gaps) if step not in (10, 20))
+    assert truncated and info["skipped_tiles"] == 1
+    with pytest.raises(ValueError, match="charge must be one of 'end', 'skip'"):
+        SkippedTilePenalty(plain, 1.0, charge="later")
+    with pytest.raises(UserError, match="config skipped_tile_charge: 'later' is not one of 'end', 'skip'"):
+        SB3AgentConfig(skipped_tile_charge="later")
 
 
 def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):

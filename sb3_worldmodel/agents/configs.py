@@ -11,6 +11,7 @@ from typing import Any
 
 from sb3_worldmodel.agents.controller import SQUASHES
 from sb3_worldmodel.envs.actions import check_action_map
+from sb3_worldmodel.envs.shaping import SKIPPED_TILE_CHARGES
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
@@ -76,6 +77,10 @@ class SB3AgentConfig(AgentConfig):
     pixels."""
     no_progress_penalty: NonNegative[float] = 0.0
     """Training episodes only: subtracted from the reward of the step at which no_progress_patience ends one."""
+    skipped_tile_charge: str = "end"
+    """When skipped_tile_penalty is charged: "end" (at the episode's end, as for CMA-ES) or "skip" (at the step that
+    leaves each tile behind, paid back if the car visits it later: the same sum over an episode that drives
+    forward, where a learner from single steps sees it; ``envs.shaping.SkippedTilePenalty``)."""
     action_repeat: Positive[int] = 1
     """Env steps per decision: each action is applied this many times and the rewards summed, in training,
     selection and evaluation alike (the world model still reads every frame). Timesteps count decisions;
@@ -115,6 +120,11 @@ class SB3AgentConfig(AgentConfig):
                 f"config eval_episodes + final_selection_episodes: "
                 f"{self.eval_episodes + self.final_selection_episodes} is more than the {SELECTION_SEEDS:,} "
                 "selection seeds"
+            )
+        if self.skipped_tile_charge not in SKIPPED_TILE_CHARGES:
+            raise UserError(
+                f"config skipped_tile_charge: {self.skipped_tile_charge!r} is not one of "
+                f"{', '.join(map(repr, SKIPPED_TILE_CHARGES))}"
             )
         if self.lr_schedule not in LR_SCHEDULES:
             raise UserError(

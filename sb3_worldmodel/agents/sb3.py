@@ -116,6 +116,7 @@ def _make_observing_env(
         "no_progress_patience": config.no_progress_patience,
         "no_progress_penalty": config.no_progress_penalty,
         "skipped_tile_penalty": config.skipped_tile_penalty,
+        "skipped_tile_charge": config.skipped_tile_charge,
     }
     common = {"seed": seed, "env_kwargs": env_kwargs, "vec_env_cls": vec_env_cls, "vec_env_kwargs": vec_env_kwargs}
     if world_model is not None and config.action_repeat == 1:

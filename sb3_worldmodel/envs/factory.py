@@ -36,6 +36,7 @@ def make_raw_env(
     no_progress_patience: int | None = None,
     no_progress_penalty: float = 0.0,
     skipped_tile_penalty: float = 0.0,
+    skipped_tile_charge: str = "end",
 ) -> gym.Env:
     """
     A CarRacing-v3 env with raw 96x96x3 frames.
@@ -48,11 +49,12 @@ def make_raw_env(
     :param no_progress_penalty: training only: subtracted from the reward of the step that ends such an episode
     :param skipped_tile_penalty: training only: charged per tile left behind unvisited when an episode ends
         (:class:`SkippedTilePenalty`; 0: off)
+    :param skipped_tile_charge: "end" (at the episode's end) or "skip" (at the step that leaves a tile behind)
     """
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     env = make_car_racing(fast=fast, render_mode=render_mode, **kwargs)
     if no_progress_patience is not None:
         env = NoProgressTermination(env, no_progress_patience, no_progress_penalty)
     if skipped_tile_penalty:
-        env = SkippedTilePenalty(env, skipped_tile_penalty)
+        env = SkippedTilePenalty(env, skipped_tile_penalty, skipped_tile_charge)
     return env

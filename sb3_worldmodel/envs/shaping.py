@@ -55,31 +55,74 @@ def skipped_tiles(car_racing: Any) -> int:
     return sum(1 for tile in car_racing.road if not tile.road_visited and tile.idx < furthest)
 
 
+SKIPPED_TILE_CHARGES = ("end", "skip")
+"""When :class:`SkippedTilePenalty` charges: at the episode's end, or at the step that leaves each tile behind."""
+
+
 class SkippedTilePenalty(gym.Wrapper):
     """
-    At the end of an episode, subtract ``penalty`` for every tile the car left behind unvisited.
+    Subtract ``penalty`` for every tile the car leaves behind unvisited.
 
     A CarRacing-v3 lap ends only once every tile has been visited (gymnasium sets ``new_lap`` on a first visit of
     tile 0 only, and the car starts on it). A car that cuts a corner past a tile therefore never finishes: it
     drives on to step 1000 and the env's step cost eats the points its lap earned, a cost that a training
-    episode ended early by :class:`NoProgressTermination` mostly does not see. This wrapper charges it at the
-    episode's end instead, as ``penalty`` per tile below the furthest one visited that was never visited; the
-    count goes to ``info["skipped_tiles"]``. Wrap it outside the other wrappers, so that every end is charged.
+    episode ended early by :class:`NoProgressTermination` mostly does not see. This wrapper charges it instead.
+
+    ``charge="end"`` charges at the episode's end, ``penalty`` per tile below the furthest one visited that was
+    never visited (:func:`skipped_tiles`): what an episode's return needs (CMA-ES). ``charge="skip"`` charges each
+    tile at the step that leaves it behind and pays the charge back if the car visits it later, so that a learner
+    from single steps (SAC's critics, PPO's advantages) sees the cost where the corner was cut, not hundreds of
+    steps later. There the furthest tile moves forward only, by less than a quarter of the track at a time, so
+    that a car turned round at the start (onto the last tiles) is not charged for the whole track. Either way the
+    count at the end goes to ``info["skipped_tiles"]``. Wrap it outside the other wrappers, so that every end is
+    charged.
 
     :param env: a CarRacing env (or one wrapping it)
-    :param penalty: subtracted per skipped tile from the reward of the episode's last step
+    :param penalty: subtracted per skipped tile
+    :param charge: "end" or "skip" (see above)
     """
 
-    def __init__(self, env: gym.Env, penalty: float) -> None:
+    def __init__(self, env: gym.Env, penalty: float, charge: str = "end") -> None:
         if penalty < 0:
             raise ValueError(f"penalty must be >= 0, got {penalty}")
+        if charge not in SKIPPED_TILE_CHARGES:
+            raise ValueError(f"charge must be one of {', '.join(map(repr, SKIPPED_TILE_CHARGES))}, got {charge!r}")
         super().__init__(env)
         self.penalty = penalty
+        self.charge = charge
+        self._reached = 0
+        self._visited: set[int] = set()
+        self._skipped = 0
+
+    def reset(self, **kwargs: Any):
+        result = self.env.reset(**kwargs)
+        self._reached, self._visited, self._skipped = 0, set(), 0
+        if self.charge == "skip":
+            self._skipped = self._count_skipped()
+        return result
+
+    def _count_skipped(self) -> int:
+        """Tiles left behind the furthest tile reached going forward (updated only when a tile was first visited)."""
+        road = self.env.unwrapped.road
+        visited = {tile.idx for tile in road if tile.road_visited}
+        if visited == self._visited:
+            return self._skipped
+        max_step = len(road) // 4
+        for idx in sorted(visited - self._visited):
+            if self._reached < idx <= self._reached + max_step:
+                self._reached = idx
+        self._visited = visited
+        return sum(1 for idx in range(self._reached) if idx not in visited)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if terminated or truncated:
+        if self.charge == "skip":
+            skipped = self._count_skipped()
+            reward -= self.penalty * (skipped - self._skipped)
+            self._skipped = skipped
+        elif terminated or truncated:
             skipped = skipped_tiles(self.env.unwrapped)
             reward -= self.penalty * skipped
+        if terminated or truncated:
             info = {**info, "skipped_tiles": skipped}
         return obs, reward, terminated, truncated, info
