@@ -36,8 +36,9 @@ class AgentConfig:
     no_progress_patience: Positive[int] | None = None
     """Training episodes only: end one after this many consecutive negative-reward steps (None: never)."""
     skipped_tile_penalty: NonNegative[float] = 0.0
-    """Training episodes only: at an episode's end, subtract this per tile left behind unvisited (a lap with a
-    skipped tile never ends in CarRacing; 0: off). Dream training ignores it."""
+    """Training episodes only: subtract this per tile left behind unvisited (a lap with a skipped tile never ends in
+    CarRacing; 0: off), at the episode's end (SB3 algorithms: as ``skipped_tile_charge`` says). Dream training
+    ignores it."""
 
     def __post_init__(self) -> None:
         validate(self, f"{type(self).__name__}")
