@@ -322,7 +322,9 @@ def test_skipped_tile_charge_at_the_skip_charges_where_the_tile_is_left_behind_a
     for step in range(40):
         for env in (plain, charged):
             for tile in env.unwrapped.road:
-                tile.road_visited = tile.road_visited or tile.idx in marks.get(step, ())
+                if not tile.road_visited and tile.idx in marks.get(step, ()):
+                    tile.road_visited = True
+                    env.unwrapped.tile_visited_count += 1
         (_, plain_reward, *_), (_, reward, terminated, truncated, info) = (
             env.step(np.zeros(3, np.float32)) for env in (plain, charged)
         )

@@ -72,7 +72,7 @@ class SkippedTilePenalty(gym.Wrapper):
     never visited (:func:`skipped_tiles`): what an episode's return needs (CMA-ES). ``charge="skip"`` charges each
     tile at the step that leaves it behind and pays the charge back if the car visits it later, so that a learner
     from single steps (SAC's critics, PPO's advantages) sees the cost where the corner was cut, not hundreds of
-    steps later. There the furthest tile moves forward only, by less than a quarter of the track at a time, so
+    steps later. There the furthest tile moves forward only, by at most a quarter of the track per new tile, so
     that a car turned round at the start (onto the last tiles) is not charged for the whole track. Either way the
     count at the end goes to ``info["skipped_tiles"]``. Wrap it outside the other wrappers, so that every end is
     charged.
@@ -102,11 +102,12 @@ class SkippedTilePenalty(gym.Wrapper):
         return result
 
     def _count_skipped(self) -> int:
-        """Tiles left behind the furthest tile reached going forward (updated only when a tile was first visited)."""
-        road = self.env.unwrapped.road
-        visited = {tile.idx for tile in road if tile.road_visited}
-        if visited == self._visited:
+        """Tiles left behind the furthest tile reached going forward (rescanned only when a tile was first visited)."""
+        car_racing = self.env.unwrapped
+        if car_racing.tile_visited_count == len(self._visited):  # no first visit this step: skip the scan
             return self._skipped
+        road = car_racing.road
+        visited = {tile.idx for tile in road if tile.road_visited}
         max_step = len(road) // 4
         for idx in sorted(visited - self._visited):
             if self._reached < idx <= self._reached + max_step:
