@@ -878,6 +878,12 @@ def test_sac_sampled_is_sac_nstep3_acting_by_sampling():
     assert sampled == dataclasses.replace(nstep3, deterministic=False), "drifted from sac_nstep3"
 
 
+def test_sac_tiles_is_sac_sampled_charging_skipped_tiles_at_the_skip():
+    sampled, tiles = load_config("sac", "sac_sampled"), load_config("sac", "sac_tiles")
+    expected = dataclasses.replace(sampled, skipped_tile_penalty=10.0, skipped_tile_charge="skip")
+    assert tiles == expected, "drifted from sac_sampled (pretrained:sac-wm2-quick was trained with these settings)"
+
+
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
     tuned = load_config("sac", "sac_tuned")
     assert tuned.action_map == "clip_brake" and tuned.no_progress_penalty > 0 and tuned.gradient_steps == 2
