@@ -436,6 +436,7 @@ def _evaluate(args: argparse.Namespace) -> None:
         result, path = evaluate_folder(
             args.agent_dir,
             episodes=args.episodes,
+            split=args.split,
             seed=args.seed,
             workers=args.workers,
             video_dir=args.video,
@@ -456,23 +457,31 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 @_command(
-    "evaluate", "Evaluate an agent folder on N fixed seeds (S .. S+N-1): mean ± std, per-episode returns to JSON."
+    "evaluate",
+    "Evaluate an agent folder on the first N seeds of a split (validation: every choice; test: reporting only): "
+    "mean ± std, per-episode returns to JSON.",
 )
 def _register_evaluate(parser: argparse.ArgumentParser) -> None:
     from sb3_worldmodel.evaluate import evaluate_folder
+    from sb3_worldmodel.seeds import EVALUATION_SPLITS
 
     parser.set_defaults(handler=_evaluate)
     parser.add_argument(
         "agent_dir", metavar="AGENT_DIR", help="agent folder written by `sb3-wm train`, or pretrained:NAME"
     )
     parser.add_argument(
-        "--episodes", type=int, default=_default(evaluate_folder, "episodes"), help="number of episodes"
+        "--episodes", type=positive_int, default=_default(evaluate_folder, "episodes"), help="number of episodes"
     )
-    parser.add_argument(
-        "--seed",
-        type=_non_negative_int,
-        default=_default(evaluate_folder, "seed"),
-        help="first episode seed (the default range is disjoint from training, selection and collection seeds)",
+    tracks = parser.add_mutually_exclusive_group()
+    tracks.add_argument(
+        "--split",
+        choices=EVALUATION_SPLITS,
+        default=_default(evaluate_folder, "split"),
+        help="seed split whose first N seeds are played: validation (1,000,000 ..; tune and choose on it) or test "
+        "(1,500,000 ..; report on it, never choose)",
+    )
+    tracks.add_argument(
+        "--seed", type=_non_negative_int, help="instead of --split, the first episode seed (seeds S .. S+N-1)"
     )
     parser.add_argument("--workers", type=_non_negative_int, help="worker processes; None: one per core, 0: in-process")
     parser.add_argument("--video", metavar="DIR", help="write mp4 videos of the first episode(s) there")
@@ -849,6 +858,133 @@ def _register_pipeline(parser: argparse.ArgumentParser) -> None:
         "--experiments", type=_experiment_list, help="comma-separated subset, e.g. 1,2,5 (default: the preset's)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
+
+
+def _study(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.stats import ScoreSummary
+    from sb3_worldmodel.study import StudyConfig, run_study
+
+    overrides = {name: getattr(args, name) for name in ("timesteps", "generations") if getattr(args, name) is not None}
+    config = StudyConfig(
+        recipe=args.recipe,
+        out=args.out or os.path.join("studies", f"{Path(args.recipe).stem}-{_model_stem(args.wm, args.pixels)}"),
+        world_model=args.wm,
+        pixels=args.pixels,
+        algo=args.algo,
+        runs=args.runs,
+        first_seed=args.seed,
+        episodes=args.episodes,
+        split=args.split,
+        adopt=args.adopt or [],
+        name=args.name,
+        result=args.result,
+        eval_workers=args.workers,
+        backend=args.backend or "process",
+        ray_address=args.ray_address,
+        overrides=overrides,
+        progress_bar=not args.no_progress,
+    )
+    with _one_line_warnings("study"):
+        result, path = run_study(config)
+    summary = ScoreSummary.from_dict(result["summary"])
+    means = ", ".join(f"{m:.1f}" for m in summary.run_means)
+    print(
+        f"{result['name']}: {summary.runs} runs x {summary.episodes} {result['split']} episodes: mean "
+        f"{summary.mean} (95% CI), IQM {summary.iqm}; run means {means}; "
+        f"{summary.tail_share:.0%} of tracks under {summary.tail_threshold:g}, worst {summary.worst:.1f}"
+    )
+    print(f"wrote {path}" + (f" and {config.result}" if config.result else ""))
+
+
+def _model_stem(world_model: str | None, pixels: bool) -> str:
+    return "pixels" if pixels or world_model is None else Path(world_model.removeprefix("pretrained:")).stem
+
+
+@_command(
+    "study",
+    "Train a recipe N times (resumable run by run, or one Ray task per run), score each run on the test split and "
+    "write one result file: per-run returns, frames, wall time, and the mean and IQM over runs with 95 percent "
+    "bootstrap intervals (rliable), the tail and the worst tracks.",
+)
+def _register_study(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.seeds import EVALUATION_SPLITS
+    from sb3_worldmodel.study import StudyConfig
+
+    def default(name: str) -> Any:
+        return _default(StudyConfig, name)
+
+    parser.set_defaults(handler=_study)
+    parser.add_argument("recipe", metavar="RECIPE", help="agent config: a shipped name (train/agents/) or a YAML file")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--wm", metavar="FILE", help="world-model checkpoint (or pretrained:NAME) the agents read")
+    source.add_argument("--pixels", action="store_true", help="pixel baselines (SB3 algorithms)")
+    parser.add_argument("--out", metavar="DIR", help="study folder; None: studies/RECIPE-WORLDMODEL")
+    parser.add_argument("--runs", type=positive_int, default=default("runs"), help="independent training runs")
+    parser.add_argument(
+        "--seed", type=_non_negative_int, default=default("first_seed"), help="seed of the first trained run"
+    )
+    parser.add_argument(
+        "--episodes", type=positive_int, default=default("episodes"), help="evaluation episodes per run"
+    )
+    parser.add_argument(
+        "--split", choices=EVALUATION_SPLITS, default=default("split"), help="split the runs are scored on"
+    )
+    parser.add_argument(
+        "--adopt",
+        nargs="+",
+        metavar="AGENT_DIR",
+        help="finished agent folders (or pretrained:NAME) taken as runs instead of training them",
+    )
+    parser.add_argument("--algo", help="algorithm; None: the recipe's algo key")
+    parser.add_argument("--timesteps", type=positive_int, help="SB3 algorithms: override the recipe's env steps")
+    parser.add_argument("--generations", type=positive_int, help="cmaes: override the recipe's generations")
+    parser.add_argument("--name", help="the study's name in its result file; None: 'RECIPE on WORLDMODEL'")
+    parser.add_argument("--result", metavar="FILE", help="also write the result file here (e.g. results/NAME.json)")
+    parser.add_argument("--workers", type=_non_negative_int, help="evaluation worker processes; None: one per core")
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        help="process (default): runs one after another here; ray: one Ray task per run, on this machine or a "
+        'cluster (pip install -e ".[ray]")',
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="ray: the cluster to join (auto, HOST:6379 or ray://HOST:10001); None: $RAY_ADDRESS if set, "
+        "else a local Ray instance",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress display")
+
+
+def _results(args: argparse.Namespace) -> None:
+    from sb3_worldmodel.results import write_results_page
+
+    changed = write_results_page(args.results, args.doc, check=args.check, figure=args.figure)
+    if args.check and changed:
+        raise UserError(f"{args.doc}: out of date with {args.results}; run `sb3-wm results`")
+    print(f"{args.doc}: {'rewritten' if changed else 'up to date'}")
+
+
+@_command(
+    "results",
+    "Regenerate the generated tables of docs/results.md (between its <!-- results:NAME --> markers) from the study "
+    "result files, and the performance-profile figure.",
+)
+def _register_results(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.results import write_results_page
+
+    parser.set_defaults(handler=_results)
+    parser.add_argument(
+        "--results", metavar="DIR", default=_default(write_results_page, "results_dir"), help="result files"
+    )
+    parser.add_argument("--doc", metavar="FILE", default=_default(write_results_page, "doc"), help="page to update")
+    parser.add_argument(
+        "--figure",
+        metavar="FILE.png",
+        default=_default(write_results_page, "figure"),
+        help="performance profiles of the test-split studies; '' for none",
+    )
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 2 if the page is out of date")
 
 
 def _report(args: argparse.Namespace) -> None:

@@ -2,8 +2,8 @@
 ``sb3-wm evaluate``: an agent's returns over N fixed seeds (mean ± std, per-episode JSON) and videos.
 
 Episodes run in this process, in worker processes or on Ray actors (:mod:`sb3_worldmodel.agents.episodes`), with
-identical returns. Seed ranges: evaluation uses S .. S+N-1 with S = 1_000_000 by default, disjoint from training,
-model selection and collection (see :mod:`sb3_worldmodel.agents.folder`).
+identical returns. Episodes are the first N seeds of a named split (:mod:`sb3_worldmodel.seeds`): ``validation`` by
+default, ``test`` for reporting; every results file names its split.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from sb3_worldmodel.files import (
 from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.parallel.backend import BackendConfig, default_workers
 from sb3_worldmodel.play import VideoFile
+from sb3_worldmodel.seeds import VALIDATION, get_split, split_of
 
 
 @dataclass
@@ -114,7 +115,7 @@ def evaluate_agent(
 
     :param agent: an agent folder (parallel or in-process) or an in-memory :class:`Agent` (in-process)
     :param episodes: number of episodes, on seeds ``seed`` .. ``seed + episodes - 1`` (unless ``seeds``)
-    :param seed: first episode seed (1_000_000: disjoint from training, selection and collection seeds)
+    :param seed: first episode seed (1_000_000: the validation split, :mod:`sb3_worldmodel.seeds`)
     :param seeds: explicit episode seeds
     :param workers: worker processes (0: in-process; None: one per core)
     :param deterministic: act with the mean action (False: sample actions, seeded per episode; None: as the agent
@@ -164,6 +165,7 @@ def evaluate_agent(
         "seconds": round(time.perf_counter() - start, 3),
         "resumed_episodes": len(seeds) - len(todo),
         "cpu": cpu_fingerprint(),  # of this process: a Ray cluster's workers may differ
+        "split": split_of(seeds),
     }
     return EvalResult(seeds, returns.tolist(), lengths.tolist(), deterministic, extra)
 
@@ -204,7 +206,8 @@ def record_videos(
 def evaluate_folder(
     agent_dir: str | os.PathLike,
     episodes: int = 100,
-    seed: int = EVAL_SEED,
+    split: str = VALIDATION.name,
+    seed: int | None = None,
     workers: int | None = None,
     video_dir: str | os.PathLike | None = None,
     video_episodes: int = 1,
@@ -219,6 +222,8 @@ def evaluate_folder(
     ``sb3-wm evaluate``: evaluate an agent folder, write the per-episode returns to JSON (atomically) and
     optionally videos of the first episodes.
 
+    :param split: play the first ``episodes`` seeds of this split (:data:`~sb3_worldmodel.seeds.EVALUATION_SPLITS`)
+    :param seed: instead of ``split``, a first episode seed (episodes on ``seed`` .. ``seed + episodes - 1``)
     :param deterministic: act with the mean action; None: as the agent was trained to act (:func:`evaluate_agent`)
     :param out: JSON file (default ``agent_dir/eval.json``)
     :param video_dir: write mp4s of the first ``video_episodes`` episodes there
@@ -226,9 +231,9 @@ def evaluate_folder(
     :param progress_bar: show episodes done and the mean so far
     :return: the result and the JSON path
     """
-    seeds = evaluation_seeds(episodes, seed)
+    seeds = get_split(split).seeds(episodes) if seed is None else evaluation_seeds(episodes, seed)
     if video_episodes < 0:
-        raise UserError(f"--video-episodes must be >= 0, got {video_episodes}")
+        raise UserError(f"video_episodes must be >= 0, got {video_episodes}")
     agent_dir = resolve_path(agent_dir)
     read_agent_info(agent_dir)  # the agent folder first: its errors name it
     out_path = Path(out) if out is not None else Path(agent_dir) / "eval.json"
@@ -279,6 +284,7 @@ def evaluate_folder(
         return os.path.relpath(Path(path).resolve(), out_path.parent.resolve())
 
     result.extra["agent_dir"] = near_out(agent_dir)
+    result.extra["model_sha256"] = identity["model_sha256"]
     if agent.world_model is not None:
         wm_path = resolve_world_model(agent.info, Path(agent_dir), check_hash=False)
         result.extra["world_model"] = {"path": near_out(wm_path), "sha256": file_sha256(wm_path)}

@@ -164,7 +164,7 @@ def _cli_error(argv, capsys) -> str:
 
 def test_bad_inputs(cmaes_dir, wm_path, tmp_path, capsys):
     err = _cli_error(["evaluate", str(cmaes_dir), "--episodes", "0"], capsys)
-    assert err == "sb3-wm evaluate: error: --episodes must be a positive number of episodes, got 0"
+    assert err.endswith("sb3-wm evaluate: error: argument --episodes: must be a positive integer, got 0")
     err = _cli_error(["evaluate", str(tmp_path / "nowhere")], capsys)
     assert err.endswith("nowhere': no such folder") and "\n" not in err
     (tmp_path / "empty").mkdir()

@@ -14,7 +14,8 @@ PACKAGE = "sb3_worldmodel"
 ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 LAYERS: list[tuple[str, ...]] = [
-    ("_lazy", "_version", "errors", "files", "settings", "train"),  # foundation: errors, files, typed settings
+    ("_lazy", "_version", "errors", "files", "settings", "seeds", "stats", "train"),  # foundation: files, settings,
+    # seed splits, statistics over runs
     ("parallel",),  # backend settings, Ray (the only module that imports it)
     ("envs",),  # fast CarRacing, env factory
     ("data",),  # rollout format, collection, datasets, preprocessing
@@ -23,6 +24,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("wrappers", "dream"),  # WorldModelObsWrapper, VecWorldModel; the dream envs
     ("agents",),  # agent folders, registry, CMA-ES, SB3 algorithms, pixel baselines, episodes
     ("evaluate", "play", "curves"),  # sb3-wm evaluate, play, curves
+    ("study", "results"),  # sb3-wm study, results
     ("pipeline",),  # config, stages, report
     ("bench",),  # every benchmark
     ("cli",),  # sb3-wm

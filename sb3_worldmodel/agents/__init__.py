@@ -22,6 +22,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "OBS_WORLD_MODEL",
             "SEED_LIMIT",
             "SELECTION_SEED",
+            "TEST_SEED",
             "TRAIN_SEED_BASE",
             "Agent",
             "WorldModelChangedWarning",

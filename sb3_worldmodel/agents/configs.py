@@ -13,11 +13,12 @@ from sb3_worldmodel.agents.controller import SQUASHES
 from sb3_worldmodel.envs.actions import check_action_map
 from sb3_worldmodel.envs.shaping import SKIPPED_TILE_CHARGES
 from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.seeds import SELECTION
 from sb3_worldmodel.settings import NonNegative, Positive, Probability, validate
 
 LR_SCHEDULES = ("constant", "linear")
-SELECTION_SEEDS = 100_000
-"""How many seeds model selection has (900_000 .. 999_999, up to the evaluation seeds): checks and final selection
+SELECTION_SEEDS = SELECTION.stop - SELECTION.start
+"""How many seeds model selection has (:data:`sb3_worldmodel.seeds.SELECTION`): checks and final selection
 together play no more tracks."""
 
 

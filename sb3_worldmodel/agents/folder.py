@@ -39,7 +39,7 @@ import torch
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
-from sb3_worldmodel.agents.configs import SELECTION_SEEDS, AgentConfig
+from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import (
@@ -55,6 +55,7 @@ from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
+from sb3_worldmodel.seeds import SELECTION, TEST, TRAINING, VALIDATION
 from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
 
 OBS_WORLD_MODEL = "world_model"
@@ -64,16 +65,13 @@ AGENT_FORMAT = "sb3-worldmodel-agent"
 AGENT_FORMAT_VERSION = 1
 CANDIDATES_DIR = "candidates"
 
-# Episode seed ranges, kept disjoint so that no evaluation track was ever seen in training or selection:
-#   [0, 900_000)             data collection (`sb3-wm collect --seed S` uses S, S+1, ...)
-#   [900_000, 1_000_000)     model selection during training (the same eval_episodes seeds at every check, then
-#                            the next final_selection_episodes for the final selection)
-#   [1_000_000, 2_000_000)   final evaluation (`sb3-wm evaluate`: S .. S+N-1, S = 1_000_000 by default)
-#   [2_000_000, 2**31)       training episodes (SB3 env seeds; CMA-ES generation seeds)
-SELECTION_SEED = 900_000
-EVAL_SEED = SELECTION_SEED + SELECTION_SEEDS  # 1_000_000
-TRAIN_SEED_BASE = 2_000_000
-SEED_LIMIT = 2**31
+# Episode seed ranges: sb3_worldmodel.seeds (selection checks take the first eval_episodes seeds of SELECTION at
+# every check, then the next final_selection_episodes for the final selection).
+SELECTION_SEED = SELECTION.start  # 900_000
+EVAL_SEED = VALIDATION.start  # 1_000_000: `sb3-wm evaluate`'s default, the validation split
+TEST_SEED = TEST.start  # 1_500_000
+TRAIN_SEED_BASE = TRAINING.start  # 2_000_000
+SEED_LIMIT = TRAINING.stop  # 2**31
 
 
 class WorldModelChangedWarning(UserWarning):

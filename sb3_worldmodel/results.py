@@ -1,0 +1,114 @@
+"""
+``sb3-wm results``: the generated tables of ``docs/results.md``, from the study result files in ``results/``.
+
+A generated block sits between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->``; everything else on the page
+is written by hand. Rerunning on unchanged result files gives the same page, byte for byte.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_worldmodel.errors import UserError
+from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.stats import ScoreSummary, performance_profiles
+from sb3_worldmodel.study import read_study
+
+STUDIES_BLOCK = "studies"
+
+
+def load_studies(results_dir: str | os.PathLike) -> list[tuple[Path, dict[str, Any]]]:
+    """Every study result file under ``results_dir``, by file name; an unreadable one is reported and skipped."""
+    found = []
+    for path in sorted(Path(results_dir).glob("*.json")):
+        try:
+            found.append((path, read_study(path)))
+        except UserError as exc:
+            print(f"skipped: {exc}", file=sys.stderr)
+    return found
+
+
+def _frames(value: float | None) -> str:
+    if value is None:
+        return "?"
+    return f"{value / 1e6:.2f}M" if value >= 1e6 else f"{value / 1e3:.0f}k"
+
+
+def _minutes(seconds: list[float | None]) -> str:
+    known = [s for s in seconds if s is not None]
+    if not known:
+        return "adopted"
+    return f"{np.mean(known) / 60:.0f} min"
+
+
+def studies_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
+    """The markdown table of every study: one row each, with links to its file."""
+    lines = [
+        "| study | algo | split | runs | agent env frames a run | world-model data frames | mean [95% CI] "
+        "| IQM [95% CI] | run means | tracks < 600 | worst | training a run | file |",
+        "|---|---|---|---:|---:|---:|---|---|---|---:|---:|---:|---|",
+    ]
+    for path, study in studies:
+        summary = ScoreSummary.from_dict(study["summary"])
+        runs = study["runs"]
+        frames = [r["agent_env_frames"] for r in runs if r.get("agent_env_frames") is not None]
+        wm_frames = (study.get("world_model") or {}).get("data_frames")
+        link = os.path.relpath(path, page_dir).replace(os.sep, "/")
+        lines.append(
+            f"| {study['name']} | {study['algo']} | {study['split']} | {summary.runs} "
+            f"| {_frames(np.mean(frames) if frames else None)} | {_frames(wm_frames) if study['world_model'] else '-'} "
+            f"| {summary.mean} | {summary.iqm} | {', '.join(f'{m:.1f}' for m in summary.run_means)} "
+            f"| {summary.tail_share:.0%} | {summary.worst:.1f} | {_minutes([r['train_seconds'] for r in runs])} "
+            f"| [{path.name}]({link}) |"
+        )
+    return "\n".join(lines)
+
+
+def replace_block(text: str, name: str, content: str, where: str) -> str:
+    """``text`` with the generated block ``name`` holding ``content``.
+
+    :raises UserError: the page has no such block
+    """
+    begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
+    start, stop = text.find(begin), text.find(end)
+    if start < 0 or stop < start:
+        raise UserError(f"{where}: no generated block '{name}' (lines {begin} and {end})")
+    return text[: start + len(begin)] + "\n" + content + "\n" + text[stop:]
+
+
+def write_results_page(
+    results_dir: str | os.PathLike = "results",
+    doc: str | os.PathLike = "docs/results.md",
+    check: bool = False,
+    figure: str | os.PathLike | None = "docs/figures/test_split_profiles.png",
+) -> bool:
+    """
+    Regenerate the page's generated blocks from the result files (``sb3-wm results``).
+
+    :param check: change nothing, only report whether the page is out of date
+    :param figure: also draw the performance profiles of the studies on the test split here (None or '': no figure)
+    :return: whether the page changed (with ``check``: would change)
+    :raises UserError: no such page, or a page without the generated blocks
+    """
+    doc = Path(doc)
+    if not doc.is_file():
+        raise UserError(f"results page '{doc}': no such file")
+    studies = load_studies(results_dir)
+    text = doc.read_text()
+    new = replace_block(text, STUDIES_BLOCK, studies_table(studies, doc.parent), f"results page '{doc}'")
+    changed = new != text
+    if check:
+        return changed
+    if changed:
+        atomic_write(doc, lambda tmp: Path(tmp).write_text(new))
+    test = {s["name"]: [r["returns"] for r in s["runs"]] for _, s in studies if s["split"] == "test"}
+    lengths = {len(returns[0]) for returns in test.values()}
+    if figure and test and len(lengths) == 1:
+        Path(figure).parent.mkdir(parents=True, exist_ok=True)
+        performance_profiles(test, np.linspace(0, 1000, 201), os.fspath(figure))
+    return changed
