@@ -888,9 +888,12 @@ def _study(args: argparse.Namespace) -> None:
         result, path = run_study(config)
     summary = ScoreSummary.from_dict(result["summary"])
     means = ", ".join(f"{m:.1f}" for m in summary.run_means)
+    if summary.runs > 1:
+        scores = f"mean {summary.mean}, IQM {summary.iqm} (95% intervals over runs); run means {means}"
+    else:
+        scores = f"mean {summary.mean.value:.1f}, IQM {summary.iqm.value:.1f} (one run: no interval over runs)"
     print(
-        f"{result['name']}: {summary.runs} runs x {summary.episodes} {result['split']} episodes: mean "
-        f"{summary.mean} (95% CI), IQM {summary.iqm}; run means {means}; "
+        f"{result['name']}: {summary.runs} x {summary.episodes} {result['split']} episodes: {scores}; "
         f"{summary.tail_share:.0%} of tracks under {summary.tail_threshold:g}, worst {summary.worst:.1f}"
     )
     print(f"wrote {path}" + (f" and {config.result}" if config.result else ""))

@@ -16,7 +16,7 @@ import numpy as np
 
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write
-from sb3_worldmodel.stats import ScoreSummary, performance_profiles
+from sb3_worldmodel.stats import Interval, ScoreSummary, performance_profiles
 from sb3_worldmodel.study import read_study
 
 STUDIES_BLOCK = "studies"
@@ -46,6 +46,11 @@ def _minutes(seconds: list[float | None]) -> str:
     return f"{np.mean(known) / 60:.0f} min"
 
 
+def _estimate(interval: Interval, runs: int) -> str:
+    # One run gives a bootstrap over runs nothing to resample: no interval, said so.
+    return interval.text() if runs > 1 else f"{interval.value:.1f} (1 run)"
+
+
 def studies_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
     """The markdown table of every study: one row each, with links to its file."""
     lines = [
@@ -62,7 +67,8 @@ def studies_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) ->
         lines.append(
             f"| {study['name']} | {study['algo']} | {study['split']} | {summary.runs} "
             f"| {_frames(np.mean(frames) if frames else None)} | {_frames(wm_frames) if study['world_model'] else '-'} "
-            f"| {summary.mean} | {summary.iqm} | {', '.join(f'{m:.1f}' for m in summary.run_means)} "
+            f"| {_estimate(summary.mean, summary.runs)} | {_estimate(summary.iqm, summary.runs)} "
+            f"| {', '.join(f'{m:.1f}' for m in summary.run_means)} "
             f"| {summary.tail_share:.0%} | {summary.worst:.1f} | {_minutes([r['train_seconds'] for r in runs])} "
             f"| [{path.name}]({link}) |"
         )
