@@ -962,25 +962,27 @@ def _register_study(parser: argparse.ArgumentParser) -> None:
 def _results(args: argparse.Namespace) -> None:
     from sb3_worldmodel.results import write_results_page
 
-    changed = write_results_page(args.results, args.doc, check=args.check, figure=args.figure)
-    if args.check and changed:
-        raise UserError(f"{args.doc}: out of date with {args.results}; run `sb3-wm results`")
-    print(f"{args.doc}: {'rewritten' if changed else 'up to date'}")
+    for number, doc in enumerate(args.doc):
+        figure = args.figure if number == 0 else None
+        changed = write_results_page(args.results, doc, check=args.check, figure=figure)
+        if args.check and changed:
+            raise UserError(f"{doc}: out of date with {args.results}; run `sb3-wm results`")
+        print(f"{doc}: {'rewritten' if changed else 'up to date'}")
 
 
 @_command(
     "results",
-    "Regenerate the generated tables of docs/results.md (between its <!-- results:NAME --> markers) from the study "
-    "result files, and the performance-profile figure.",
+    "Regenerate the generated tables of docs/results.md and README.md (between their <!-- results:NAME --> lines) "
+    "from the study result files, and the performance-profile figure.",
 )
 def _register_results(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.results import write_results_page
+    from sb3_worldmodel.results import PAGES, write_results_page
 
     parser.set_defaults(handler=_results)
     parser.add_argument(
         "--results", metavar="DIR", default=_default(write_results_page, "results_dir"), help="result files"
     )
-    parser.add_argument("--doc", metavar="FILE", default=_default(write_results_page, "doc"), help="page to update")
+    parser.add_argument("--doc", metavar="FILE", nargs="+", default=list(PAGES), help="pages to update")
     parser.add_argument(
         "--figure",
         metavar="FILE.png",

@@ -7,6 +7,7 @@ is written by hand. Rerunning on unchanged result files gives the same page, byt
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -20,6 +21,8 @@ from sb3_worldmodel.stats import Interval, ScoreSummary, performance_profiles
 from sb3_worldmodel.study import read_study
 
 STUDIES_BLOCK = "studies"
+SHIPPED_BLOCK = "shipped"
+PAGES = ("docs/results.md", "README.md")
 
 
 def load_studies(results_dir: str | os.PathLike) -> list[tuple[Path, dict[str, Any]]]:
@@ -75,38 +78,71 @@ def studies_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) ->
     return "\n".join(lines)
 
 
-def replace_block(text: str, name: str, content: str, where: str) -> str:
-    """``text`` with the generated block ``name`` holding ``content``.
+def shipped_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
+    """The shipped agents' test-split scores, one row per study that adopts shipped agents, beside the score on the
+    validation split that picked each (``pretrained/manifest.json``)."""
+    from sb3_worldmodel.files import PRETRAINED_PREFIX, pretrained_dir
 
-    :raises UserError: the page has no such block
-    """
+    manifest_path = pretrained_dir() / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    lines = [
+        "| agent | algorithm | test split: mean (IQM) | tracks < 600 | worst | env frames | validation, chosen on |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    ranked = sorted(studies, key=lambda item: -item[1]["summary"]["mean"]["value"])
+    for path, study in ranked:
+        runs = study["runs"]
+        if study["split"] != "test" or not all(
+            r["adopted"] and r["agent_dir"].startswith(PRETRAINED_PREFIX) for r in runs
+        ):
+            continue
+        summary = ScoreSummary.from_dict(study["summary"])
+        names = [r["agent_dir"] for r in runs]
+        validation = [manifest.get(n.removeprefix(PRETRAINED_PREFIX), {}).get("score", {}).get("mean") for n in names]
+        frames = [r.get("agent_env_frames") for r in runs]
+        link = os.path.relpath(path, page_dir).replace(os.sep, "/")
+        lines.append(
+            f"| {', '.join(f'`{n}`' for n in names)} | {study['algo']} "
+            f"| [{summary.mean.value:.1f} ({summary.iqm.value:.1f})]({link}) | {summary.tail_share:.0%} "
+            f"| {summary.worst:.0f} | {', '.join(_frames(f) for f in frames)} "
+            f"| {', '.join('?' if v is None else f'{v:.1f}' for v in validation)} |"
+        )
+    return "\n".join(lines)
+
+
+def replace_block(text: str, name: str, content: str) -> str:
+    """``text`` with the generated block ``name`` holding ``content`` (unchanged where it has no such block)."""
     begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
     start, stop = text.find(begin), text.find(end)
     if start < 0 or stop < start:
-        raise UserError(f"{where}: no generated block '{name}' (lines {begin} and {end})")
+        return text
     return text[: start + len(begin)] + "\n" + content + "\n" + text[stop:]
 
 
 def write_results_page(
     results_dir: str | os.PathLike = "results",
-    doc: str | os.PathLike = "docs/results.md",
+    doc: str | os.PathLike = PAGES[0],
     check: bool = False,
     figure: str | os.PathLike | None = "docs/figures/test_split_profiles.png",
 ) -> bool:
     """
-    Regenerate the page's generated blocks from the result files (``sb3-wm results``).
+    Regenerate a page's generated blocks (``studies``: every study; ``shipped``: the shipped agents) from the
+    result files (``sb3-wm results``).
 
     :param check: change nothing, only report whether the page is out of date
     :param figure: also draw the performance profiles of the studies on the test split here (None or '': no figure)
     :return: whether the page changed (with ``check``: would change)
-    :raises UserError: no such page, or a page without the generated blocks
+    :raises UserError: no such page, or a page without generated blocks
     """
     doc = Path(doc)
     if not doc.is_file():
         raise UserError(f"results page '{doc}': no such file")
     studies = load_studies(results_dir)
     text = doc.read_text()
-    new = replace_block(text, STUDIES_BLOCK, studies_table(studies, doc.parent), f"results page '{doc}'")
+    if "<!-- results:" not in text:
+        raise UserError(f"results page '{doc}': no generated block (a line <!-- results:NAME --> and its end)")
+    new = replace_block(text, STUDIES_BLOCK, studies_table(studies, doc.parent))
+    new = replace_block(new, SHIPPED_BLOCK, shipped_table(studies, doc.parent))
     changed = new != text
     if check:
         return changed

@@ -194,14 +194,15 @@ def test_results_page_is_generated_from_result_files_and_stable(study, tmp_path,
     assert f"{mean['value']:.1f} [{mean['low']:.1f}, {mean['high']:.1f}]" in page and "(../results/tiny.json)" in page
     assert not write_results_page(results, doc, figure=None) and doc.read_text() == page
     doc.write_text("# no blocks\n")
-    with pytest.raises(UserError, match="no generated block 'studies'"):
+    with pytest.raises(UserError, match="no generated block"):
         write_results_page(results, doc)
 
 
-def test_the_committed_results_page_is_up_to_date():
+@pytest.mark.parametrize("page", ["docs/results.md", "README.md"])
+def test_the_committed_pages_are_up_to_date_with_the_result_files(page):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    results, doc = os.path.join(root, "results"), os.path.join(root, "docs", "results.md")
-    assert not write_results_page(results, doc, check=True), "docs/results.md is stale: run `sb3-wm results`"
+    results, doc = os.path.join(root, "results"), os.path.join(root, page)
+    assert not write_results_page(results, doc, check=True), f"{page} is stale: run `sb3-wm results`"
 
 
 def test_evaluate_on_the_test_split(study):
