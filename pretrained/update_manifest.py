@@ -31,14 +31,35 @@ def entry(name: str, source: dict) -> dict:
     return result
 
 
+def test_scores() -> dict[str, dict]:
+    """Each shipped agent's 100 returns on the test split, from the study result files in ../results/."""
+    scores = {}
+    for path in sorted((HERE.parent / "results").glob("*.json")):
+        study = json.loads(path.read_text())
+        for run in study.get("runs", []):
+            if study.get("split") == "test" and run.get("agent_dir", "").startswith("pretrained:"):
+                scores[run["agent_dir"].removeprefix("pretrained:")] = {**run, "file": path.name}
+    return scores
+
+
 def table(manifest: dict) -> str:
-    rows = ["| name | what | score (100 episodes) | size | trained by |", "|---|---|---|---|---|"]
+    rows = [
+        "| name | what | test split (100 episodes) | validation, chosen on (100 episodes) | size | trained by |",
+        "|---|---|---|---|---|---|",
+    ]
+    tests = test_scores()
     for name, item in manifest.items():
         size_bytes = sum((HERE / file).stat().st_size for file in item["files"])
         size = f"{size_bytes / 2**20:.1f} MB" if size_bytes >= 2**20 / 10 else f"{size_bytes / 2**10:.0f} KB"
         score = item.get("score")
         shown = f"{score['mean']:.1f} ± {score['std']:.1f} (min {score['min']:.0f})" if score else "-"
-        rows.append(f"| `pretrained:{name}` | {item['description']} | {shown} | {size} | `{item['command']}` |")
+        test = tests.get(name)
+        on_test = "-" if score is None else "not scored"
+        if test is not None:
+            on_test = f"[{test['mean']:.1f} ± {test['std']:.1f} (min {test['min']:.0f})](../results/{test['file']})"
+        rows.append(
+            f"| `pretrained:{name}` | {item['description']} | {on_test} | {shown} | {size} | `{item['command']}` |"
+        )
     return "\n".join(rows)
 
 
