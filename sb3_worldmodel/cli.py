@@ -878,6 +878,7 @@ def _study(args: argparse.Namespace) -> None:
         adopt=args.adopt or [],
         name=args.name,
         result=args.result,
+        table1_column=args.table1,
         eval_workers=args.workers,
         backend=args.backend or "process",
         ray_address=args.ray_address,
@@ -943,6 +944,11 @@ def _register_study(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--generations", type=positive_int, help="cmaes: override the recipe's generations")
     parser.add_argument("--name", help="the study's name in its result file; None: 'RECIPE on WORLDMODEL'")
     parser.add_argument("--result", metavar="FILE", help="also write the result file here (e.g. results/NAME.json)")
+    parser.add_argument(
+        "--table1",
+        choices=("baseline", "WM1", "WM2"),
+        help="the column of the paper's Table I this study fills, in its algorithm's row (sb3-wm results)",
+    )
     parser.add_argument("--workers", type=_non_negative_int, help="evaluation worker processes; None: one per core")
     parser.add_argument(
         "--backend",

@@ -22,6 +22,13 @@ from sb3_worldmodel.study import read_study
 
 STUDIES_BLOCK = "studies"
 SHIPPED_BLOCK = "shipped"
+TABLE1_BLOCK = "table1"
+PAPER_TABLE1 = {  # "World Models for Deep Reinforcement Learning", Table I: mean ± std over 100 trials, CarRacing-v0
+    "cmaes": {"baseline": "-46 ± 13", "WM1": "632 ± 184", "WM2": "825 ± 150"},
+    "ddpg": {"baseline": "845 ± 167", "WM1": "710 ± 206", "WM2": "842 ± 78"},
+    "ppo": {"baseline": "153 ± 137", "WM1": "739 ± 186", "WM2": "812 ± 158"},
+}
+TABLE1_ROWS = {"cmaes": "CMA-ES", "ddpg": "DDPG", "ppo": "PPO"}
 PAGES = ("docs/results.md", "README.md")
 
 
@@ -110,6 +117,34 @@ def shipped_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) ->
     return "\n".join(lines)
 
 
+def table1(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
+    """The paper's Table I beside the studies that fill its cells (``sb3-wm study --table1 COLUMN``): each cell the
+    mean over runs with its interval and n, the worst track; "not run" where no study fills it."""
+    cells: dict[tuple[str, str], tuple[Path, dict[str, Any]]] = {}
+    for path, study in studies:
+        column = study.get("table1_column")
+        if column is not None and study["algo"] in PAPER_TABLE1:
+            cells[(study["algo"], column)] = (path, study)
+    header = "| agent | " + " | ".join(f"{c} | paper" for c in PAPER_TABLE1["ppo"]) + " |"
+    lines = [header, "|---|" + "---|---:|" * len(PAPER_TABLE1["ppo"])]
+    for algo, paper in PAPER_TABLE1.items():
+        row = [TABLE1_ROWS[algo]]
+        for column, theirs in paper.items():
+            found = cells.get((algo, column))
+            if found is None:
+                ours = "not run"
+            else:
+                path, study = found
+                summary = ScoreSummary.from_dict(study["summary"])
+                link = os.path.relpath(path, page_dir).replace(os.sep, "/")
+                ours = (
+                    f"[{_estimate(summary.mean, summary.runs)}]({link}), n = {summary.runs}, worst {summary.worst:.0f}"
+                )
+            row += [ours, theirs]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 def replace_block(text: str, name: str, content: str) -> str:
     """``text`` with the generated block ``name`` holding ``content`` (unchanged where it has no such block)."""
     begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
@@ -126,8 +161,8 @@ def write_results_page(
     figure: str | os.PathLike | None = "docs/figures/test_split_profiles.png",
 ) -> bool:
     """
-    Regenerate a page's generated blocks (``studies``: every study; ``shipped``: the shipped agents) from the
-    result files (``sb3-wm results``).
+    Regenerate a page's generated blocks (``studies``: every study; ``shipped``: the shipped agents; ``table1``: the
+    paper's Table I) from the result files (``sb3-wm results``).
 
     :param check: change nothing, only report whether the page is out of date
     :param figure: also draw the performance profiles of the studies on the test split here (None or '': no figure)
@@ -143,6 +178,7 @@ def write_results_page(
         raise UserError(f"results page '{doc}': no generated block (a line <!-- results:NAME --> and its end)")
     new = replace_block(text, STUDIES_BLOCK, studies_table(studies, doc.parent))
     new = replace_block(new, SHIPPED_BLOCK, shipped_table(studies, doc.parent))
+    new = replace_block(new, TABLE1_BLOCK, table1(studies, doc.parent))
     changed = new != text
     if check:
         return changed

@@ -31,6 +31,8 @@ from sb3_worldmodel.stats import ScoreSummary, summarize
 STUDY_FORMAT = "sb3-worldmodel-study"
 STUDY_FORMAT_VERSION = 1
 STUDY_FILE = "study.json"
+TABLE1_COLUMNS = ("baseline", "WM1", "WM2")
+"""The columns of the paper's Table I: pixels, the first world model, the world model of iteration 2."""
 RUN_TASK_TIMEOUT = 7 * 24 * 3600.0
 """Ray: seconds a whole training run may take before it is counted as failed (a week)."""
 
@@ -62,6 +64,9 @@ class StudyConfig:
     """Existing agent folders taken as the first runs (in order) instead of training them."""
     name: str | None = None
     """The study's name in its result file; None: ``RECIPE on WORLD_MODEL`` (or ``on pixels``)."""
+    table1_column: str | None = None
+    """The cell of the paper's Table I this study fills, in the row of its algorithm: ``baseline`` (pixels),
+    ``WM1`` or ``WM2``; None: no cell (a recipe beyond the paper)."""
     result: str | None = None
     """Also write the result file here (e.g. the repository's ``results/``); None: only ``out/study.json``."""
     eval_max_episode_steps: int | None = None
@@ -87,6 +92,8 @@ class StudyConfig:
         if len(self.adopt) > self.runs:
             raise UserError(f"{len(self.adopt)} folders to adopt but only {self.runs} runs")
         get_split(self.split).seeds(self.episodes)
+        if self.table1_column not in (None, *TABLE1_COLUMNS):
+            raise UserError(f"table1_column: {self.table1_column!r} is not one of {', '.join(TABLE1_COLUMNS)}")
         BackendConfig(self.backend, self.ray_address)  # its errors, now
         from sb3_worldmodel.agents.registry import check_algo
 
@@ -373,6 +380,7 @@ def study_result(config: StudyConfig, records: list[dict[str, Any]], command: st
         "obs": "pixels" if config.pixels else "world_model",
         "world_model": wm,
         "overrides": config.overrides,
+        "table1_column": config.table1_column,
         "split": config.split,
         "episodes": config.episodes,
         "episode_seeds": [seeds[0], seeds[-1]],

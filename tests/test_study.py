@@ -218,3 +218,21 @@ def test_evaluate_on_the_test_split(study):
     assert json.loads(out.read_text())["split"] == "collection"
     with pytest.raises(SystemExit):
         cli.main(["evaluate", str(path.parent / "run-0"), "--split", "test", "--seed", "3"])
+
+
+def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
+    _, result, _ = study
+    results, doc = tmp_path / "results", tmp_path / "results.md"
+    results.mkdir()
+    (results / "cell.json").write_text(json.dumps({**result, "table1_column": "WM2"}))
+    (results / "other.json").write_text(json.dumps({**result, "name": "beyond the paper"}))
+    doc.write_text("<!-- results:table1 -->\n<!-- /results:table1 -->\n")
+    write_results_page(results, doc, figure=None)
+    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in doc.read_text().splitlines() if line[:2] == "| "}
+    mean = result["summary"]["mean"]
+    assert rows["| CMA-ES"][4].startswith(f"[{mean['value']:.1f} [{mean['low']:.1f}, {mean['high']:.1f}]](results/cell.json)")
+    assert "n = 3" in rows["| CMA-ES"][4] and rows["| CMA-ES"][5].startswith("825 ± 150")
+    assert rows["| CMA-ES"][:4] == ["not run", "-46 ± 13", "not run", "632 ± 184"]
+    assert rows["| PPO"][::2] == ["not run"] * 3 and rows["| DDPG"][::2] == ["not run"] * 3
+    with pytest.raises(UserError, match="table1_column: 'WM3'"):
+        StudyConfig(**{**study[0].__dict__, "table1_column": "WM3"})
