@@ -26,9 +26,21 @@ PRETRAINED_PREFIX = "pretrained:"
 PRETRAINED_ENV = "SB3WM_PRETRAINED"
 
 
+PRETRAINED_PACKAGE = "sb3_worldmodel.pretrained"
+"""The repository's ``pretrained/`` folder, installed as this package (in a wheel as in an editable install)."""
+
+
 def pretrained_dir() -> Path:
-    """Where ``pretrained:NAME`` looks: ``$SB3WM_PRETRAINED``, else the repository's ``pretrained/`` folder."""
-    return Path(os.environ.get(PRETRAINED_ENV) or Path(__file__).resolve().parents[1] / "pretrained")
+    """
+    Where ``pretrained:NAME`` looks: ``$SB3WM_PRETRAINED``, else the installed shipped models (the repository's
+    ``pretrained/`` folder), else, in a checkout run without installing it, that folder beside the package.
+    """
+    if os.environ.get(PRETRAINED_ENV):
+        return Path(os.environ[PRETRAINED_ENV])
+    try:
+        return Path(os.fspath(importlib.resources.files(PRETRAINED_PACKAGE)))
+    except (ModuleNotFoundError, TypeError):  # not installed (TypeError: a namespace or zipped resource)
+        return Path(__file__).resolve().parents[1] / "pretrained"
 
 
 def pretrained_names() -> list[str]:

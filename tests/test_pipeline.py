@@ -22,7 +22,7 @@ from sb3_worldmodel.pipeline import PipelineConfig, load_pipeline_config, read_e
 from sb3_worldmodel.pipeline.report import COLUMNS, PAPER_TABLE, agent_folder
 
 CHECKOUT = Path(__file__).resolve().parents[1]
-WHEEL_SOURCES = ("pyproject.toml", "README.md", "sb3_worldmodel", "train")
+WHEEL_SOURCES = ("pyproject.toml", "README.md", "sb3_worldmodel", "train", "pretrained")
 """What the wheel is built from (copied, so the build leaves nothing in the checkout)."""
 
 
@@ -86,6 +86,26 @@ def test_the_wheel_is_what_runs(wheel_install, tmp_path):
     assert Path(run.stdout.strip()).is_relative_to(wheel_install)
     presets = sorted(p.name for p in (wheel_install / "sb3_worldmodel" / "train" / "presets").glob("*.yaml"))
     assert presets == ["cpu.yaml", "full.yaml", "quick.yaml", "smoke.yaml", "solve.yaml"]
+
+
+def test_shipped_models_load_by_name_from_the_wheel(wheel_install, tmp_path):
+    """pretrained:NAME from a regular install, run outside the checkout: the models ship inside the wheel."""
+    if not (CHECKOUT / "pretrained" / "manifest.json").is_file():
+        pytest.skip("no models shipped")
+    env = {k: v for k, v in os.environ.items() if k != "SB3WM_PRETRAINED"} | {"PYTHONPATH": str(wheel_install)}
+    probe = (
+        "from sb3_worldmodel.files import resolve_path; from sb3_worldmodel.agents import load_agent; "
+        "print(resolve_path('pretrained:wm2-quick')); print(load_agent('pretrained:cmaes-wm2-quick-pop24').algo)"
+    )
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    path, algo = run.stdout.split()
+    assert Path(path).is_relative_to(wheel_install) and Path(path).is_file() and algo == "cmaes"
+    command = [sys.executable, "-m", "sb3_worldmodel.cli", "evaluate", "pretrained:cmaes-wm1-quick", "--episodes", "1"]
+    command += ["--max-steps", "20", "--workers", "0", "--out", str(tmp_path / "eval.json"), "--no-progress"]
+    run = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert json.loads((tmp_path / "eval.json").read_text())["lengths"] == [20]
 
 
 def test_smoke_pipeline_runs_every_stage_and_reports_every_cell(smoke_run):
