@@ -230,7 +230,9 @@ def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
     write_results_page(results, doc, figure=None)
     rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in doc.read_text().splitlines() if line[:2] == "| "}
     mean = result["summary"]["mean"]
-    assert rows["| CMA-ES"][4].startswith(f"[{mean['value']:.1f} [{mean['low']:.1f}, {mean['high']:.1f}]](results/cell.json)")
+    assert rows["| CMA-ES"][4].startswith(
+        f"[{mean['value']:.1f} [{mean['low']:.1f}, {mean['high']:.1f}]](results/cell.json)"
+    )
     assert "n = 3" in rows["| CMA-ES"][4] and rows["| CMA-ES"][5].startswith("825 ± 150")
     assert rows["| CMA-ES"][:4] == ["not run", "-46 ± 13", "not run", "632 ± 184"]
     assert rows["| PPO"][::2] == ["not run"] * 3 and rows["| DDPG"][::2] == ["not run"] * 3
