@@ -1,8 +1,9 @@
 """
 Scores over independent training runs, as the field reports them (rliable; Agarwal et al., 2021, "Deep RL at the
-Edge of the Statistical Precipice"): the mean of run means and the interquartile mean over every (run, track)
-score, each with a 95% stratified bootstrap interval over runs, the tail (share of tracks under a threshold, the
-worst track), the probability that one recipe beats another, and performance profiles.
+Edge of the Statistical Precipice"): the mean of run means with a 95% bootstrap interval over runs, the
+interquartile mean over every (run, track) score with rliable's 95% stratified bootstrap interval, the tail (share
+of tracks under a threshold, the worst track), the probability that one recipe beats another, and performance
+profiles.
 
 Scores are arrays of shape (runs, episodes): one row per training run, its 100 evaluation returns.
 """
@@ -52,9 +53,10 @@ class ScoreSummary:
     episodes: int
     """Evaluation episodes per run."""
     mean: Interval
-    """Mean over runs of each run's mean return, with its interval."""
+    """Mean over runs of each run's mean return, with its interval from resampling whole runs."""
     iqm: Interval
-    """Interquartile mean over every (run, episode) return, with its interval."""
+    """Interquartile mean over every (run, episode) return, with rliable's stratified bootstrap interval (each
+    track a task)."""
     run_means: list[float]
     """Each run's mean return, in run order."""
     run_stds: list[float]
@@ -101,19 +103,24 @@ def _as_scores(scores: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
 
 
 def _interval_estimates(scores: np.ndarray) -> tuple[Interval, Interval]:
+    """
+    The mean of run means, its interval from resampling whole runs (a run's tracks move together: a weak run is
+    weak on every track), and the IQM over every (run, track) return with rliable's stratified bootstrap, each
+    track a task (runs resampled track by track, which ignores that tie and so gives a narrower interval).
+    """
     from rliable import library as rly
     from rliable import metrics
 
-    def aggregate(x: np.ndarray) -> np.ndarray:
-        # The mean of the (run, track) matrix is the mean of run means: every run plays the same tracks.
-        return np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)])
-
     with _bootstrap_random_state() as random_state:
         point, interval = rly.get_interval_estimates(
-            {"recipe": scores}, aggregate, reps=BOOTSTRAP_REPS, random_state=random_state
+            {"runs": scores.mean(axis=1, keepdims=True), "tracks": scores},
+            lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]),
+            reps=BOOTSTRAP_REPS,
+            random_state=random_state,
         )
-    (mean, iqm), (low, high) = point["recipe"], interval["recipe"]
-    return Interval(float(mean), float(low[0]), float(high[0])), Interval(float(iqm), float(low[1]), float(high[1]))
+    mean = Interval(float(point["runs"][0]), float(interval["runs"][0][0]), float(interval["runs"][1][0]))
+    iqm = Interval(float(point["tracks"][1]), float(interval["tracks"][0][1]), float(interval["tracks"][1][1]))
+    return mean, iqm
 
 
 def summarize(
