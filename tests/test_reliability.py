@@ -278,24 +278,31 @@ def test_bad_inputs_do_no_work_first(world, capsys):
     assert sorted(os.listdir(world["agent"])) == before and not os.listdir(world["dir"])
 
 
-def test_latent_cache_beside_the_output_when_data_is_read_only(world, tmp_path):
-    """train-mdrnn caches its encodings beside the data when it can, else beside --out, or in --cache-dir."""
-    from sb3_worldmodel.files import file_sha256
-
+def _mdrnn_config(world, tmp_path) -> MDRNNTrainConfig:
     out = tmp_path / "wm" / "world_model.pt"
-    config = MDRNNTrainConfig(
+    return MDRNNTrainConfig(
         data=[world["data"]], vae=world["vae"], out=str(out), epochs=1, seq_len=8, progress=False,
         tensorboard=False, device="cpu", cache_dir=str(tmp_path / "cache"),
     )  # fmt: skip
-    train_mdrnn(config)
+
+
+def test_latent_cache_in_the_cache_dir_when_given(world, tmp_path):
+    """train-mdrnn caches its encodings in --cache-dir when it is given."""
+    from sb3_worldmodel.files import file_sha256
+
+    train_mdrnn(_mdrnn_config(world, tmp_path))
     cached = latent_cache_dir(world["data"], file_sha256(world["vae"]), tmp_path / "cache")
     assert len(list(cached.glob("rollout_*.npz"))) == 3
-    if ROOT:
-        return  # root writes into read-only folders: the read-only half cannot be tried here
+
+
+@pytest.mark.skipif(ROOT, reason="root writes into read-only folders: a read-only data folder cannot be made")
+def test_latent_cache_beside_the_output_when_data_is_read_only(world, tmp_path):
+    """train-mdrnn caches its encodings beside the data when it can, else beside --out."""
     data = tmp_path / "ro-data"
     shutil.copytree(world["data"], data)
     data.chmod(0o555)
     try:
+        config = _mdrnn_config(world, tmp_path)
         train_mdrnn(dataclass_replace(config, data=[str(data)], cache_dir=None, out=str(tmp_path / "w2" / "w.pt")))
         assert not list(data.glob("latents-*"))
         assert list((tmp_path / "w2").glob("latents-*/*/rollout_*.npz"))
