@@ -510,10 +510,33 @@ def test_ppo_squash_output_keeps_its_mean_actions_inside_the_box(wm_path, tmp_pa
         PPOConfig(squash_output=True)
 
 
-@pytest.mark.parametrize(("algo", "pixels"), [("ppo", False), ("ddpg", False), ("sac", False), ("ppo", True)])
-def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_path, monkeypatch):
+def _acting_load_equals_sb3s_own(agent_dir, observations: np.ndarray, monkeypatch) -> None:
+    """load_agent with unpickling refused acts exactly as the model SB3's own load (which unpickles) rebuilds."""
     import cloudpickle
 
+    from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
+    from sb3_worldmodel.agents.folder import read_agent_info
+    from sb3_worldmodel.files import resolve_path
+
+    folder = resolve_path(agent_dir)
+    info = read_agent_info(folder)
+    own = SB3_ALGORITHMS[info["algo"]].sb3_class.load(folder / info["files"]["best"], device="cpu")
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("unpickled while loading an agent to act")
+
+    with monkeypatch.context() as blocked:
+        blocked.setattr(cloudpickle, "loads", refuse)
+        agent = load_agent(agent_dir)
+    assert agent.normalize is None  # SB3's own model would need the same observation scaling
+    np.testing.assert_array_equal(agent.predict(observations)[0], own.predict(observations, deterministic=True)[0])
+
+
+@pytest.mark.parametrize(
+    ("algo", "pixels"),
+    [("ppo", False), ("ddpg", False), ("sac", False), ("tqc", False), ("crossq", False), ("ppo", True)],
+)
+def test_loading_an_agent_to_act_unpickles_nothing_and_equals_sb3s_load(algo, pixels, wm_path, tmp_path, monkeypatch):
     out = tmp_path / algo
     config = {**SB3_TEST_CONFIG, "eval_episodes": 1, "max_episode_steps": 20}
     if algo != "ppo":
@@ -522,17 +545,21 @@ def test_loading_an_agent_to_act_unpickles_nothing(algo, pixels, wm_path, tmp_pa
         config.update(lr_schedule="linear", use_sde=True)
     source = {"pixels": True} if pixels else {"world_model": wm_path}
     train_agent(algo, out, **source, config=config, timesteps=40, device="cpu", progress_bar=False)
-    pickled = load_agent(out)
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("unpickled while loading an agent to act")
-
-    monkeypatch.setattr(cloudpickle, "loads", refuse)
-    agent = load_agent(out)
-    env = agent.make_env(max_episode_steps=5)
-    obs, _ = env.reset(seed=0)
+    env = load_agent(out).make_env(max_episode_steps=5)
+    observations = np.stack([env.reset(seed=seed)[0] for seed in range(4)])
     env.close()
-    np.testing.assert_array_equal(agent.predict(obs)[0], pickled.predict(obs)[0])
+    _acting_load_equals_sb3s_own(out, observations, monkeypatch)
+
+
+def test_shipped_sb3_agents_load_to_act_without_unpickling(monkeypatch):
+    from sb3_worldmodel.files import pretrained_dir
+
+    shipped = sorted(p.parent.name for p in pretrained_dir().glob("*/best_model.zip"))
+    if not shipped:
+        pytest.skip("no SB3 agents shipped")
+    observations = np.random.default_rng(0).normal(0.0, 1.0, (16, 288)).astype(np.float32)
+    for name in shipped:
+        _acting_load_equals_sb3s_own(f"pretrained:{name}", observations, monkeypatch)
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
