@@ -69,14 +69,14 @@ def _init_wm(args: argparse.Namespace) -> None:
 
 @_command("init-wm", "Write an untrained (randomly initialised) world model (Experiment 1).")
 def _register_init_wm(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.models.world_model import init_world_model
+    from sb3_worldmodel.models.defaults import INIT_SEED  # init_world_model's default, without torch
 
     parser.set_defaults(handler=_init_wm)
     parser.add_argument("--out", required=True, help="checkpoint file to write")
     parser.add_argument(
         "--seed",
         type=_non_negative_int,
-        default=_default(init_world_model, "seed"),
+        default=INIT_SEED,
         help="seed of the random initialisation",
     )
 
@@ -254,7 +254,7 @@ def _register_train(parser: argparse.ArgumentParser) -> None:
     from sb3_worldmodel.agents.configs import CMAESConfig
     from sb3_worldmodel.agents.registry import ALGOS
     from sb3_worldmodel.agents.train import train_agent
-    from sb3_worldmodel.dream import DreamConfig
+    from sb3_worldmodel.dream_config import DreamConfig
 
     parser.set_defaults(handler=_train)
     parser.add_argument("algo", choices=ALGOS, help="algorithm")
@@ -386,7 +386,8 @@ def _dream(args: argparse.Namespace) -> None:
     "frames as an mp4; or measure its reward and done heads on recorded rollouts.",
 )
 def _register_dream(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.dream import write_dream_video
+    # write_dream_video's defaults, without the dream envs (torch, SB3)
+    from sb3_worldmodel.dream_config import VIDEO_FPS, VIDEO_SEED, VIDEO_STEPS, VIDEO_TEMPERATURE
 
     parser.set_defaults(handler=_dream)
     parser.add_argument("wm", metavar="WM", help="world-model checkpoint")
@@ -397,16 +398,14 @@ def _register_dream(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="instead: print the reward head's error and the done head's precision and recall on these rollouts",
     )
-    parser.add_argument("--steps", type=positive_int, default=_default(write_dream_video, "steps"), help="at most")
-    parser.add_argument(
-        "--temperature", type=_positive_float, default=_default(write_dream_video, "temperature"), help="MDN T"
-    )
+    parser.add_argument("--steps", type=positive_int, default=VIDEO_STEPS, help="at most")
+    parser.add_argument("--temperature", type=_positive_float, default=VIDEO_TEMPERATURE, help="MDN T")
     parser.add_argument(
         "--starts", nargs="+", metavar="DIR", help="rollout folders whose first frames start it; None: a real reset"
     )
     parser.add_argument("--agent", metavar="DIR", help="agent folder that drives; None: a fixed gentle-gas action")
-    parser.add_argument("--seed", type=_non_negative_int, default=_default(write_dream_video, "seed"), help="seed")
-    parser.add_argument("--fps", type=positive_int, default=_default(write_dream_video, "fps"), help="video fps")
+    parser.add_argument("--seed", type=_non_negative_int, default=VIDEO_SEED, help="seed")
+    parser.add_argument("--fps", type=positive_int, default=VIDEO_FPS, help="video fps")
 
 
 def _add_acting_flags(parser: argparse.ArgumentParser) -> None:
@@ -725,7 +724,7 @@ def _train_vae(args: argparse.Namespace) -> None:
     "<out>.last.pt, .csv, .tb/ and .recon.png beside it; rerun the same command to resume.",
 )
 def _register_train_vae(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.training.vae import VAETrainConfig
+    from sb3_worldmodel.training.configs import VAETrainConfig
 
     parser.set_defaults(handler=_train_vae)
     parser.add_argument("--out", required=True, metavar="FILE", help="VAE checkpoint to write (the best epoch)")
@@ -770,7 +769,7 @@ def _train_mdrnn(args: argparse.Namespace) -> None:
     "(VAE + MDRNN) that WorldModelObsWrapper loads; rerun the same command to resume.",
 )
 def _register_train_mdrnn(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig
+    from sb3_worldmodel.training.configs import MDRNNTrainConfig
 
     parser.set_defaults(handler=_train_mdrnn)
     parser.add_argument("--vae", required=True, metavar="FILE", help="VAE checkpoint from `sb3-wm train-vae`")

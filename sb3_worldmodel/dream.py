@@ -12,11 +12,9 @@ Temperature (World Models): the mixture logits are divided by T and renormalised
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +24,14 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_worldmodel.data.rollouts import CorruptRolloutError, Rollout, open_rollout_dirs
+from sb3_worldmodel.dream_config import (
+    DREAM_MAX_STEPS,
+    VIDEO_FPS,
+    VIDEO_SEED,
+    VIDEO_STEPS,
+    VIDEO_TEMPERATURE,
+    DreamConfig,
+)
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.models.mdrnn import LSTMState, MDRNNOutput
@@ -33,35 +39,8 @@ from sb3_worldmodel.models.vae import frames_to_tensor
 from sb3_worldmodel.models.world_model import WorldModel
 from sb3_worldmodel.wrappers import load_world_model, world_model_observation_space
 
-DREAM_MAX_STEPS = 1000
-"""CarRacing-v3's time limit, the dream's default."""
 START_SEEDS = (2_000_000, 2**31)
 """Seeds of fresh real resets drawn by dreams: the training seed range (agents.folder), never an evaluation track."""
-
-
-@dataclass
-class DreamConfig:
-    """How dreams are dreamt: recorded in agent.json by ``sb3-wm train --dream``."""
-
-    temperature: float = 1.0
-    """MDN temperature: mixture logits / T, sigmas x sqrt(T)."""
-    starts: list[str] | None = None
-    """Rollout folders whose first frames start the dreams (None: a fresh real reset per dream)."""
-    done_threshold: float = 0.5
-    """A step terminates when the done head's probability exceeds this."""
-    max_episode_steps: int = DREAM_MAX_STEPS
-    """Dreams are cut after this many steps."""
-
-    def __post_init__(self) -> None:
-        if not (self.temperature > 0 and math.isfinite(self.temperature)):
-            raise UserError(f"--temperature must be a positive number, got {self.temperature}")
-        if not 0 < self.done_threshold < 1:
-            raise UserError(f"dream done_threshold must be in (0, 1), got {self.done_threshold}")
-        if self.max_episode_steps < 1:
-            raise UserError(f"dream max_episode_steps must be >= 1, got {self.max_episode_steps}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 Starts = Sequence[str | os.PathLike] | np.ndarray | None
@@ -458,12 +437,12 @@ def head_metrics(
 def write_dream_video(
     ckpt: str | os.PathLike | WorldModel,
     path: str | os.PathLike,
-    steps: int = 300,
-    temperature: float = 1.0,
+    steps: int = VIDEO_STEPS,
+    temperature: float = VIDEO_TEMPERATURE,
     starts: Starts = None,
-    seed: int = 0,
+    seed: int = VIDEO_SEED,
     policy: Any = None,
-    fps: int = 50,
+    fps: int = VIDEO_FPS,
     scale: int = 4,
 ) -> dict[str, Any]:
     """

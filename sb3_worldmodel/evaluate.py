@@ -18,14 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from sb3_worldmodel.agents.episodes import (
-    AgentSpec,
-    check_workers,
-    evaluation_seeds,
-    like_a_worker,
-    make_runner,
-    run_episode,
-)
 from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent, read_agent_info, resolve_world_model
 from sb3_worldmodel.agents.registry import MODEL_FILES
 from sb3_worldmodel.errors import UserError
@@ -39,10 +31,12 @@ from sb3_worldmodel.files import (
     resolve_path,
     write_json,
 )
-from sb3_worldmodel.models.device import cpu_fingerprint
 from sb3_worldmodel.parallel.backend import BackendConfig, default_workers
 from sb3_worldmodel.play import VideoFile
 from sb3_worldmodel.seeds import VALIDATION, get_split, split_of
+
+# The episode runner and the device module (torch) are imported where episodes run, so that sb3-wm evaluate --help
+# (which reads evaluate_folder's defaults) imports neither torch nor SB3.
 
 
 @dataclass
@@ -127,6 +121,9 @@ def evaluate_agent(
     :param known: (return, length) of seeds already played (a resumed evaluation): not played again
     :param on_episode: called with (seed, return, length) the moment each episode ends
     """
+    from sb3_worldmodel.agents.episodes import AgentSpec, evaluation_seeds, make_runner
+    from sb3_worldmodel.models.device import cpu_fingerprint
+
     seeds = evaluation_seeds(episodes, seed) if seeds is None else [int(s) for s in seeds]
     if not seeds:
         raise UserError("no episodes to evaluate")
@@ -182,6 +179,8 @@ def record_videos(
 
     :return: the video files
     """
+    from sb3_worldmodel.agents.episodes import like_a_worker, run_episode
+
     video_dir = Path(video_dir)
     video_dir.mkdir(parents=True, exist_ok=True)
     env = agent.make_env(render_mode="rgb_array", max_episode_steps=max_episode_steps)
@@ -231,6 +230,8 @@ def evaluate_folder(
     :param progress_bar: show episodes done and the mean so far
     :return: the result and the JSON path
     """
+    from sb3_worldmodel.agents.episodes import check_workers, evaluation_seeds
+
     seeds = get_split(split).seeds(episodes) if seed is None else evaluation_seeds(episodes, seed)
     if video_episodes < 0:
         raise UserError(f"video_episodes must be >= 0, got {video_episodes}")
@@ -325,6 +326,8 @@ def compare_with_record(agent_dir: str | os.PathLike, result: EvalResult) -> str
         return line + "other episodes than these, not comparable"
     if abs(result.mean - score["mean"]) <= 1e-6 and abs(result.std - score["std"]) <= 1e-6:
         return line + "the same"
+    from sb3_worldmodel.models.device import cpu_fingerprint
+
     here = cpu_fingerprint()
     if cpu == here:
         return line + f"differs by {result.mean - score['mean']:+.1f} on the same kind of CPU"

@@ -18,16 +18,16 @@ from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import cv2
 import gymnasium as gym
 import numpy as np
-import torch
 
-from sb3_worldmodel.agents.episodes import Step, like_a_worker, run_episode
 from sb3_worldmodel.agents.folder import EVAL_SEED, OBS_WORLD_MODEL, Agent, load_agent
 from sb3_worldmodel.envs.factory import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, check_output_file
+
+# OpenCV, torch and the episode runner are imported where an episode is played or drawn, so that sb3-wm play --help
+# (which reads play's defaults) imports none of them.
 
 PANEL = 192
 """Side of each panel in pixels."""
@@ -143,6 +143,8 @@ def write_trace(path: str | os.PathLike, rows: list[TraceRow]) -> None:
 
 
 def _panel(image: np.ndarray, title: str) -> np.ndarray:
+    import cv2
+
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, axis=2)
     panel = cv2.resize(image, (PANEL, PANEL), interpolation=cv2.INTER_NEAREST)
@@ -153,6 +155,8 @@ def _panel(image: np.ndarray, title: str) -> np.ndarray:
 
 
 def _bar(width: int, score: float, step: int, action: np.ndarray) -> np.ndarray:
+    import cv2
+
     bar = np.zeros((BAR, width, 3), dtype=np.uint8)
     steer, gas, brake = (float(a) for a in np.ravel(action)[:3])
     text = f"step {step:4d}   score {score:7.1f}   steer {steer:+.2f}  gas {gas:.2f}  brake {brake:.2f}"
@@ -167,20 +171,24 @@ class PanelRenderer:
         self.agent = agent
         self.world_model = agent.world_model if agent.obs_mode == OBS_WORLD_MODEL else None
 
-    @torch.no_grad()
     def _decode(self, z: np.ndarray) -> np.ndarray:
-        vae = self.world_model.vae
-        x = vae.decode(torch.as_tensor(z, dtype=torch.float32, device=self.world_model.device).reshape(1, -1))
-        return (x[0].clamp(0, 1) * 255).round().byte().permute(1, 2, 0).cpu().numpy()
+        import torch
 
-    @torch.no_grad()
+        with torch.no_grad():
+            vae = self.world_model.vae
+            x = vae.decode(torch.as_tensor(z, dtype=torch.float32, device=self.world_model.device).reshape(1, -1))
+            return (x[0].clamp(0, 1) * 255).round().byte().permute(1, 2, 0).cpu().numpy()
+
     def predicted_z(self, observation: np.ndarray) -> np.ndarray:
         """The MDN-RNN's guess of the next z from the h in ``observation``: its most likely component's mean."""
-        config = self.world_model.config
-        h = torch.as_tensor(observation[config.z_size :], dtype=torch.float32, device=self.world_model.device)
-        output = self.world_model.mdrnn.predict((h.reshape(1, -1), None))
-        best = int(output.log_pi[0].argmax())
-        return output.mus[0, best].cpu().numpy()
+        import torch
+
+        with torch.no_grad():
+            config = self.world_model.config
+            h = torch.as_tensor(observation[config.z_size :], dtype=torch.float32, device=self.world_model.device)
+            output = self.world_model.mdrnn.predict((h.reshape(1, -1), None))
+            best = int(output.log_pi[0].argmax())
+            return output.mus[0, best].cpu().numpy()
 
     def render(self, frame: np.ndarray, observation: np.ndarray, next_observation: np.ndarray) -> list[np.ndarray]:
         """The panels of one step: the frame and observation before the action, the observation after it."""
@@ -225,6 +233,8 @@ def play_episode(
     :param trace: filled with a :class:`TraceRow` per env frame
     :return: (return, length), the same as an evaluation episode on that seed
     """
+    from sb3_worldmodel.agents.episodes import Step, like_a_worker, run_episode
+
     raw = make_raw_env(agent.info.get("fast_env", True), None, max_episode_steps)
     recorder = _LastFrames(raw if trace is None else _Trace(raw, trace))
     env = agent.wrap_env(recorder)
@@ -259,6 +269,8 @@ class VideoFile:
         self.partial = path.with_name(f".{path.stem}.partial{path.suffix}")
 
     def add(self, frame: np.ndarray) -> None:
+        import cv2
+
         self.count += 1
         if self.gif:
             if (self.count - 1) % self.gif_every == 0:

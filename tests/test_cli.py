@@ -88,6 +88,45 @@ def test_top_level_help_and_the_package_import_none_of_the_heavy_libraries():
     assert done.stdout.strip() == ""
 
 
+_COMMAND_HELPS_IMPORTS = """
+import argparse, importlib.abc, sys
+
+class Refuse(importlib.abc.MetaPathFinder):
+    '''Refuses the first import of a module under ``names`` (and remembers it, should someone catch the error).'''
+
+    def __init__(self, *names):
+        self.names, self.refused = names, []
+
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in self.names:
+            self.refused.append(name)
+            raise ImportError(f"{name}: refused, a command's --help must not import it")
+
+refuse = Refuse("torch", "stable_baselines3", "sb3_contrib", "Box2D", "pygame", "cma", "cv2")
+sys.meta_path.insert(0, refuse)
+import sb3_worldmodel  # registers the fast env, which imports gymnasium's core: no more of gymnasium after it
+refuse.names += ("gymnasium",)
+from sb3_worldmodel import cli
+for name in cli.COMMANDS:
+    parser = cli.build_parser(name)
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    text = action.choices[name].format_help()
+    assert text.startswith(f"usage: sb3-wm {name}") and "--help" in text, (name, text)
+print(" ".join(refuse.refused))
+"""
+
+
+def test_every_command_help_imports_none_of_the_heavy_libraries():
+    # sb3-wm COMMAND --help reads its defaults from the library, from modules that import torch, SB3, OpenCV and
+    # the rest of gymnasium (Box2D, pygame) only in the functions that need them
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _COMMAND_HELPS_IMPORTS], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == ""
+
+
 def test_a_command_builds_its_own_flags_and_only_the_one_help_of_the_others():
     parser = build_parser("evaluate")
     action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))

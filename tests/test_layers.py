@@ -21,7 +21,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("data",),  # rollout format, collection, datasets, preprocessing
     ("models",),  # ConvVAE, MDRNN, WorldModel, checkpoints
     ("training",),  # the epoch loop of the VAE and the MDN-RNN
-    ("wrappers", "dream"),  # WorldModelObsWrapper, VecWorldModel; the dream envs
+    ("wrappers", "dream", "dream_config"),  # WorldModelObsWrapper, VecWorldModel; the dream envs, their settings
     ("agents",),  # agent folders, registry, CMA-ES, SB3 algorithms, pixel baselines, episodes
     ("evaluate", "play", "curves"),  # sb3-wm evaluate, play, curves
     ("study", "results"),  # sb3-wm study, results

@@ -5,22 +5,25 @@ parameter names where they exist) and how the SB3 model is built from it. Adding
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sb3_contrib import TQC, CrossQ
-from stable_baselines3 import DDPG, PPO, SAC
-from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.utils import LinearSchedule
-from torch import nn
 
 from sb3_worldmodel.agents.configs import SB3AgentConfig
-from sb3_worldmodel.agents.pixels import PixelEncoderCNN
-from sb3_worldmodel.agents.policies import DecayingOUNoise, PaperDDPGPolicy, StepDecaySchedule, WorldModelExtractor
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.settings import NonNegative, Positive, Probability
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.utils import LinearSchedule
+
+    from sb3_worldmodel.agents.policies import StepDecaySchedule
+
+# SB3, torch and the networks are imported where a model is built (the functions below), so that the algorithms'
+# names, titles and configs (the registry, ``sb3-wm train --help``) import none of them.
 
 
 @dataclass
@@ -143,6 +146,11 @@ def _replay_kwargs(config: DDPGConfig | MaxEntropyConfig) -> dict[str, Any]:
 def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool, adam_eps: float) -> dict[str, Any]:
     # adam_eps: SB3's own choice per policy (1e-5 for PPO's, torch's 1e-8 for the off-policy ones), which SB3 only
     # fills in when no optimizer_kwargs are given
+    from torch import nn
+
+    from sb3_worldmodel.agents.pixels import PixelEncoderCNN
+    from sb3_worldmodel.agents.policies import WorldModelExtractor
+
     optimizer_kwargs: dict[str, Any] = {"eps": adam_eps}
     if config.fused_adam:
         optimizer_kwargs["fused"] = True
@@ -157,12 +165,16 @@ def _shared_policy_kwargs(config: SB3AgentConfig, pixels: bool, adam_eps: float)
 def learning_rate(config: SB3AgentConfig) -> float | LinearSchedule:
     """SB3's learning_rate argument: the number, or a schedule from it down to 0 (``lr_schedule: linear``)."""
     if config.lr_schedule == "linear":
+        from stable_baselines3.common.utils import LinearSchedule
+
         return LinearSchedule(config.learning_rate, 0.0, 1.0)
     return config.learning_rate
 
 
 def clip_schedule(config: PPOConfig, n_envs: int) -> StepDecaySchedule:
     """The paper's clip range 0.1 -> 0.01, x0.995 per update, as an SB3 schedule."""
+    from sb3_worldmodel.agents.policies import StepDecaySchedule
+
     return StepDecaySchedule(
         config.clip_range, config.clip_range_min, config.clip_range_decay, config.timesteps, config.n_steps * n_envs
     )
@@ -206,6 +218,8 @@ def ppo_resumed(model: Any, config: PPOConfig) -> None:
 
 def ddpg_kwargs(config: DDPGConfig, env: Any, pixels: bool) -> dict[str, Any]:
     """DDPG's constructor arguments with the paper's networks, noise and hyperparameters."""
+    from sb3_worldmodel.agents.policies import DecayingOUNoise, PaperDDPGPolicy
+
     action_dim = int(np.prod(env.action_space.shape))
     noise = DecayingOUNoise(
         np.zeros(action_dim),
@@ -362,8 +376,8 @@ class SB3Algorithm:
     """Command-line name: ``sb3-wm train NAME``."""
     title: str
     """Name in tables and figures."""
-    sb3_class: type[BaseAlgorithm]
-    """The SB3 (or sb3-contrib) class."""
+    sb3_class_path: str
+    """Where the SB3 (or sb3-contrib) class is, ``module:name``: :attr:`sb3_class` imports it."""
     config_class: type[SB3AgentConfig]
     """Its settings."""
     make_kwargs: Callable[[Any, Any, bool], dict[str, Any]]
@@ -371,14 +385,20 @@ class SB3Algorithm:
     resumed: Callable[[Any, Any], None] | None = None
     """Called on a model loaded to resume training, with the run's config."""
 
+    @property
+    def sb3_class(self) -> type[BaseAlgorithm]:
+        """The SB3 (or sb3-contrib) class (imported here, at first use: see :attr:`sb3_class_path`)."""
+        module, name = self.sb3_class_path.split(":")
+        return getattr(importlib.import_module(module), name)
+
 
 SB3_ALGORITHMS: dict[str, SB3Algorithm] = {
     algo.name: algo
     for algo in (
-        SB3Algorithm("ppo", "PPO", PPO, PPOConfig, ppo_kwargs, ppo_resumed),
-        SB3Algorithm("ddpg", "DDPG", DDPG, DDPGConfig, ddpg_kwargs),
-        SB3Algorithm("sac", "SAC", SAC, OffPolicyConfig, off_policy_kwargs),
-        SB3Algorithm("tqc", "TQC", TQC, TQCConfig, off_policy_kwargs),
-        SB3Algorithm("crossq", "CrossQ", CrossQ, CrossQConfig, crossq_kwargs),
+        SB3Algorithm("ppo", "PPO", "stable_baselines3:PPO", PPOConfig, ppo_kwargs, ppo_resumed),
+        SB3Algorithm("ddpg", "DDPG", "stable_baselines3:DDPG", DDPGConfig, ddpg_kwargs),
+        SB3Algorithm("sac", "SAC", "stable_baselines3:SAC", OffPolicyConfig, off_policy_kwargs),
+        SB3Algorithm("tqc", "TQC", "sb3_contrib:TQC", TQCConfig, off_policy_kwargs),
+        SB3Algorithm("crossq", "CrossQ", "sb3_contrib:CrossQ", CrossQConfig, crossq_kwargs),
     )
 }

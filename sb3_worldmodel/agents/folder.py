@@ -35,13 +35,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
-from sb3_worldmodel.agents.pixels import wrap_pixels
 from sb3_worldmodel.agents.registry import (
     ALGOS,
     MODEL_FILES,
@@ -56,7 +54,9 @@ from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
 from sb3_worldmodel.seeds import SELECTION, TEST, TRAINING, VALIDATION
-from sb3_worldmodel.wrappers import WorldModelObsWrapper, load_world_model
+
+# torch, SB3 and the world-model wrappers are imported where an agent is made or loaded, so that reading agent
+# folders and their seeds (sb3-wm curves, every command's --help) imports neither.
 
 OBS_WORLD_MODEL = "world_model"
 OBS_PIXELS = "pixels"
@@ -114,6 +114,7 @@ def new_agent_info(
 ) -> dict[str, Any]:
     """The ``agent.json`` content of a new training run."""
     import stable_baselines3
+    import torch
 
     info: dict[str, Any] = {
         "format": AGENT_FORMAT,
@@ -254,8 +255,12 @@ class Agent:
     def wrap_env(self, env: gym.Env) -> gym.Env:
         """Apply the observation wrappers, action repeat and action map the agent was trained with to a raw env."""
         if self.obs_mode == OBS_WORLD_MODEL:
+            from sb3_worldmodel.wrappers import WorldModelObsWrapper
+
             env = WorldModelObsWrapper(env, self.world_model)
         else:
+            from sb3_worldmodel.agents.pixels import wrap_pixels
+
             pixels = self.info["pixels"]
             env = wrap_pixels(env, pixels["image_size"], pixels["frame_stack"], pixels["interpolation"])
         env = repeat_actions(env, self.info.get("action_repeat", 1))  # older agent folders record neither
@@ -295,6 +300,8 @@ def load_agent(
     :param candidate: instead of ``which``, the final-selection candidate checked at this many timesteps (SB3)
     :raises UserError: missing folder, agent.json, model file or world model
     """
+    from sb3_worldmodel.wrappers import load_world_model
+
     if which not in ("best", "last"):
         raise UserError(f"which: expected 'best' or 'last', got {which!r}")
     agent_dir = resolve_path(agent_dir)

@@ -15,9 +15,6 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
-import torch
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
 from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
@@ -161,6 +158,9 @@ def acting_objects(algo: str, config: AgentConfig, observation_space: Any, actio
     unpickles nothing: the spaces and the policy class and kwargs rebuilt from the agent's config, and constant
     stand-ins for what only training reads (schedules, buffers, noise, episode statistics).
     """
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
     entry = SB3_ALGORITHMS[algo]
     env = SimpleNamespace(observation_space=observation_space, action_space=action_space)
     kwargs = entry.make_kwargs(config, env, pixels)
@@ -239,6 +239,8 @@ def drop_optimizer_state(path: str | os.PathLike) -> int:
     Acting never reads them, so the policy acts exactly as before, and a model trained on from here starts its
     optimizer afresh. For shipping: the moments of PPO's policy are twice the size of its weights.
     """
+    import torch
+
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:

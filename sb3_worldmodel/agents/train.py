@@ -6,17 +6,13 @@ import os
 from pathlib import Path
 from typing import Any
 
-from sb3_worldmodel.agents.cmaes import train_cmaes
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.folder import agent_file_mtime, mark_failed
 from sb3_worldmodel.agents.registry import check_algo, load_config
-from sb3_worldmodel.agents.sb3 import train_sb3
-from sb3_worldmodel.dream import DreamConfig
+from sb3_worldmodel.dream_config import DreamConfig
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import check_output_dir, not_a_file, resolve_path
-from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.parallel.backend import BackendConfig
-from sb3_worldmodel.wrappers import load_world_model
 
 
 def train_agent(
@@ -48,6 +44,12 @@ def train_agent(
     :param overrides: config fields that win over ``config`` (None values ignored)
     :return: the agent folder
     """
+    # the trainers (torch, SB3) here, not above: sb3-wm train --help reads this signature's defaults without them
+    from sb3_worldmodel.agents.cmaes import train_cmaes
+    from sb3_worldmodel.agents.sb3 import train_sb3
+    from sb3_worldmodel.models.device import resolve_device
+    from sb3_worldmodel.wrappers import load_world_model
+
     check_algo(algo)
     if (world_model is None) == (not pixels):
         raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 
@@ -41,7 +40,10 @@ class Preprocessing:
         size = (self.image_size, self.image_size)
         if frame.shape[:2] == size:
             return np.ascontiguousarray(frame)
-        return cv2.resize(frame, size, interpolation=_INTERPOLATIONS[self.interpolation])
+        import cv2  # here, not above: the configs that hold a Preprocessing import without OpenCV
+
+        return cv2.resize(frame, size, interpolation=getattr(cv2, _INTERPOLATIONS[self.interpolation]))
 
 
-_INTERPOLATIONS = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
+_INTERPOLATIONS = {"area": "INTER_AREA", "linear": "INTER_LINEAR"}
+"""Each interpolation's OpenCV flag, by name."""

@@ -14,7 +14,6 @@ from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from sb3_worldmodel.errors import UserError
 
@@ -99,25 +98,9 @@ def map_actions(env: gym.Env, action_map: str) -> gym.Env:
     return _WRAPPERS[action_map](env) if action_map in _WRAPPERS else env
 
 
-class VecMappedActions(VecEnvWrapper):
-    """The VecEnv counterpart of an action map's wrapper (``ClipBrakeActions`` or ``NoBrakeActions``), put outside
-    ``VecWorldModel`` for the same reason."""
-
-    def __init__(self, venv, single: type[_AgentActions]) -> None:
-        super().__init__(venv, action_space=single.agent_space)
-        self.to_car_racing = single.to_car_racing
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self.venv.step_async(self.to_car_racing(np.asarray(actions, dtype=np.float32)))
-
-    def step_wait(self):
-        return self.venv.step_wait()
-
-    def reset(self):
-        return self.venv.reset()
-
-
 def map_vec_actions(venv, action_map: str):
     """The VecEnv counterpart of :func:`map_actions`."""
+    from sb3_worldmodel.envs.vec_actions import VecMappedActions  # SB3: only where vector envs are made
+
     check_action_map(action_map)
     return VecMappedActions(venv, _WRAPPERS[action_map]) if action_map in _WRAPPERS else venv

@@ -6,7 +6,6 @@ from typing import Any
 
 import gymnasium as gym
 
-from sb3_worldmodel.envs.car_racing import resolve_env_id
 from sb3_worldmodel.envs.shaping import NoProgressTermination, SkippedTilePenalty
 
 
@@ -21,11 +20,15 @@ def make_car_racing(fast: bool = True, render_mode: str | None = None, **kwargs:
         ``max_episode_steps``, ...).
     :return: the environment.
     """
+    from sb3_worldmodel.envs.car_racing import resolve_env_id  # Box2D and pygame: when an env is made
+
     return gym.make(resolve_env_id(fast), render_mode=render_mode, **kwargs)
 
 
 def env_id(fast: bool = True) -> str:
     """Gym id of the CarRacing-v3 flavour the agents run on (the fast, pixel-identical one by default)."""
+    from sb3_worldmodel.envs.car_racing import resolve_env_id
+
     return resolve_env_id(fast)
 
 

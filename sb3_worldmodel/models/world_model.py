@@ -14,6 +14,7 @@ from torch import nn
 from sb3_worldmodel.data.preprocessing import Preprocessing
 from sb3_worldmodel.errors import CheckpointError
 from sb3_worldmodel.models.checkpoint import load_checkpoint, save_checkpoint
+from sb3_worldmodel.models.defaults import INIT_SEED
 from sb3_worldmodel.models.mdrnn import MDRNN, LSTMState
 from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor
 
@@ -140,7 +141,7 @@ class WorldModel(nn.Module):
         return model.to(device).eval()
 
 
-def init_world_model(seed: int = 0, config: WorldModelConfig | None = None) -> WorldModel:
+def init_world_model(seed: int = INIT_SEED, config: WorldModelConfig | None = None) -> WorldModel:
     """An untrained (randomly initialised) world model: Experiment 1's baseline and the tests' fixture."""
     torch.manual_seed(seed)
     model = WorldModel(config)

@@ -10,10 +10,20 @@ from dataclasses import dataclass
 from sb3_worldmodel.errors import UserError
 
 BACKENDS = ("process", "ray")
-WORKER_PRELOAD = ("sb3_worldmodel.agents.episodes", "sb3_worldmodel.data.collect", "stable_baselines3", "torch._dynamo")
+WORKER_PRELOAD = (
+    "sb3_worldmodel.agents.episodes",
+    "sb3_worldmodel.agents.policies",
+    "sb3_worldmodel.agents.pixels",
+    "sb3_worldmodel.data.collect",
+    "sb3_worldmodel.envs.car_racing",
+    "stable_baselines3",
+    "sb3_contrib",
+    "torch._dynamo",
+)
 """Modules the forkserver imports once, so that each worker forked from it starts without importing them. torch's
 optimizers import ``torch._dynamo`` when the first one is built (every SB3 model, even one loaded only to act):
-2 to 4 s per worker otherwise (docs/performance.md)."""
+2 to 4 s per worker otherwise (docs/performance.md). The env (Box2D, pygame), the networks and sb3-contrib are named
+too: the modules above import them only where an env is made or a model loaded, not when they are imported."""
 DEFAULT_TASK_TIMEOUT = 600.0  # seconds; a full 1000-step episode or rollout takes a few seconds on one core
 
 

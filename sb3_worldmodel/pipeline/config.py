@@ -20,8 +20,7 @@ from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import TRAIN_PACKAGE, read_yaml
 from sb3_worldmodel.parallel.backend import BackendConfig
 from sb3_worldmodel.settings import NonNegative, Positive, load_settings
-from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig
-from sb3_worldmodel.training.vae import VAETrainConfig
+from sb3_worldmodel.training.configs import MDRNNTrainConfig, VAETrainConfig
 
 
 @contextlib.contextmanager

@@ -26,12 +26,10 @@ from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_folder
 from sb3_worldmodel.files import atomic_write, check_output_dir
-from sb3_worldmodel.models.world_model import init_world_model
 from sb3_worldmodel.pipeline.config import PipelineConfig, load_pipeline_config, read_experiments
 from sb3_worldmodel.pipeline.report import agent_folder, best_agent, write_report
 from sb3_worldmodel.play import play
-from sb3_worldmodel.training.mdrnn import MDRNNTrainConfig, train_mdrnn
-from sb3_worldmodel.training.vae import VAETrainConfig, train_vae
+from sb3_worldmodel.training.configs import MDRNNTrainConfig, VAETrainConfig
 
 WM1_SEED, WM2_RANDOM_SEED, WM2_POLICY_SEED = 0, 200_000, 300_000
 """First rollout seed of each data set: disjoint ranges, and disjoint from evaluation's 1_000_000 and up."""
@@ -193,6 +191,8 @@ class Pipeline:
         data = [str(d) for d in data_dirs]
 
         def run_vae() -> tuple[None, str]:
+            from sb3_worldmodel.training.vae import train_vae  # torch: when the stage runs, not with --help
+
             result = train_vae(
                 VAETrainConfig(
                     data=data,
@@ -206,6 +206,8 @@ class Pipeline:
             return None, f"best epoch {result.best_epoch} of {result.epochs}, validation loss {result.best_loss:.4g}"
 
         def run_mdrnn() -> tuple[None, str]:
+            from sb3_worldmodel.training.mdrnn import train_mdrnn
+
             result = train_mdrnn(
                 MDRNNTrainConfig(
                     data=data,
@@ -273,6 +275,8 @@ class Pipeline:
             untrained = self.run_dir / "untrained" / "world_model.pt"
 
             def run_init() -> tuple[None, str]:
+                from sb3_worldmodel.models.world_model import init_world_model
+
                 init_world_model(self.config.seed).save(untrained)
                 return None, f"wrote {untrained}"
 

@@ -8,8 +8,9 @@ from sb3_worldmodel._lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
+        "sb3_worldmodel.training.configs": ["MDRNNTrainConfig", "VAETrainConfig"],
         "sb3_worldmodel.training.loop": ["EpochLoop", "TrainingFiles", "TrainResult"],
-        "sb3_worldmodel.training.mdrnn": ["MDRNNTrainConfig", "encode_rollouts", "latent_cache_dir", "train_mdrnn"],
-        "sb3_worldmodel.training.vae": ["VAETrainConfig", "save_reconstruction_grid", "train_vae"],
+        "sb3_worldmodel.training.mdrnn": ["encode_rollouts", "latent_cache_dir", "train_mdrnn"],
+        "sb3_worldmodel.training.vae": ["save_reconstruction_grid", "train_vae"],
     },
 )

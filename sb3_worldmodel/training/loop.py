@@ -24,32 +24,7 @@ from torch import nn
 
 from sb3_worldmodel.errors import NonFiniteLossError, UserError
 from sb3_worldmodel.files import atomic_write
-from sb3_worldmodel.settings import Fraction, NonNegative
-
-
-@dataclass(kw_only=True)
-class TrainConfig:
-    """Settings the VAE's and the MDN-RNN's training share (keyword-only; each model adds its own)."""
-
-    data: list[str]
-    """Rollout folders written by ``sb3-wm collect``."""
-    out: str
-    """The best checkpoint (lowest validation loss); ``.last.pt``, ``.csv``, ``.tb/`` go beside it."""
-    device: str = "auto"
-    """Torch device: auto (CUDA when available), cpu, cuda, ..."""
-    val_fraction: Fraction = 0.05
-    """Fraction of whole rollouts held out for validation (the same split for the VAE and the MDN-RNN with the
-    same seed); 0: none, the best epoch is by training loss."""
-    seed: NonNegative[int] = 0
-    """Seed of the initialisation, the shuffling, the z sampling and the train/validation split."""
-    progress: bool = True
-    """Progress bars and per-epoch lines."""
-    tensorboard: bool = True
-    """Write TensorBoard scalars."""
-
-    def __post_init__(self) -> None:
-        if isinstance(self.data, str):
-            self.data = [self.data]
+from sb3_worldmodel.training.configs import TrainConfig  # noqa: F401  (re-exported: it was defined here)
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,49 +32,8 @@ from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.models.mdrnn import MDRNN, MDRNNLoss, mdrnn_loss
 from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor, load_vae
 from sb3_worldmodel.models.world_model import WorldModel, WorldModelConfig
-from sb3_worldmodel.settings import NonNegative, Positive, validate
-from sb3_worldmodel.training.loop import EpochLoop, Progress, TrainConfig, TrainingFiles, TrainResult, restore_training
-
-
-@dataclass
-class MDRNNTrainConfig(TrainConfig):
-    """Settings of :func:`train_mdrnn` (``sb3-wm train-mdrnn``)."""
-
-    vae: str
-    """VAE checkpoint from ``sb3-wm train-vae``: encodes the frames and becomes part of the world model."""
-    epochs: Positive[int] = 20
-    """Total epochs; a resumed run trains the remaining ones."""
-    seq_len: Positive[int] = 32
-    """Steps per training sequence (the paper: 32)."""
-    batch_size: Positive[int] = 16
-    """Sequences per batch (the paper: 16)."""
-    lr: Positive[float] = 1e-3
-    """Adam learning rate."""
-    max_sequences: Positive[int] | None = None
-    """At most this many training sequences per epoch; None: all."""
-    max_val_sequences: Positive[int] | None = 2_000
-    """At most this many validation sequences (the same ones every epoch); None: all."""
-    hidden_size: Positive[int] = 256
-    """LSTM hidden size (h in the observation [z, h])."""
-    n_gaussians: Positive[int] = 5
-    """Mixture components of the MDN head."""
-    reward_weight: NonNegative[float] = 1.0
-    """Weight of the reward MSE in the loss."""
-    done_weight: NonNegative[float] = 1.0
-    """Weight of the done BCE in the loss."""
-    max_grad_norm: Positive[float] | None = None
-    """Clip the gradient norm to this; None: no clipping."""
-    chunk_rollouts: Positive[int] = 64
-    """Rollouts' latent series loaded and shuffled together (about 0.26 MB per 1000-step rollout)."""
-    encode_batch_size: Positive[int] = 250
-    """Frames per VAE forward pass when encoding the rollouts."""
-    cache_dir: str | None = None
-    """Where the latent series are cached (``latents-<VAE hash>/<data folder name>/``); None: beside each data
-    folder when it is writable, else beside ``out``."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        validate(self, "train-mdrnn")
+from sb3_worldmodel.training.configs import MDRNNTrainConfig
+from sb3_worldmodel.training.loop import EpochLoop, Progress, TrainingFiles, TrainResult, restore_training
 
 
 def latent_cache_dir(data_dir: str | os.PathLike, vae_sha256: str, cache_root: str | os.PathLike | None = None) -> Path:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,34 +17,8 @@ from sb3_worldmodel.files import atomic_write, check_output_file
 from sb3_worldmodel.models.checkpoint import save_checkpoint
 from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor, load_vae, vae_loss
-from sb3_worldmodel.settings import NonNegative, Positive, validate
-from sb3_worldmodel.training.loop import EpochLoop, Progress, TrainConfig, TrainingFiles, TrainResult, restore_training
-
-
-@dataclass
-class VAETrainConfig(TrainConfig):
-    """Settings of :func:`train_vae` (``sb3-wm train-vae``)."""
-
-    epochs: Positive[int] = 10
-    """Total epochs; a resumed run trains the remaining ones."""
-    batch_size: Positive[int] = 100
-    """Frames per batch."""
-    lr: Positive[float] = 1e-4
-    """Adam learning rate."""
-    max_frames: Positive[int] | None = None
-    """At most this many training frames per epoch (from random rollouts, new ones each epoch); None: all."""
-    max_val_frames: Positive[int] | None = 10_000
-    """At most this many validation frames (the same ones every epoch); None: all."""
-    z_size: Positive[int] = 32
-    """Latent size."""
-    kl_tolerance: NonNegative[float] = 0.5
-    """Free bits: the KL of each image is floored at kl_tolerance x z_size nats."""
-    chunk_rollouts: Positive[int] = 16
-    """Rollouts loaded and shuffled together (memory: about 12 MB per 1000-step rollout, twice with prefetch)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        validate(self, "train-vae")
+from sb3_worldmodel.training.configs import VAETrainConfig
+from sb3_worldmodel.training.loop import EpochLoop, Progress, TrainingFiles, TrainResult, restore_training
 
 
 def save_reconstruction_grid(
