@@ -19,6 +19,7 @@ import io
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -96,12 +97,32 @@ def log_fault(record: dict) -> None:
 
 
 def kill_mid_run(
-    args: list[str], milestone: Callable[[], bool], tool: str, max_delay: float = 1.0, workers: int = 0
+    args: list[str],
+    milestone: Callable[[], bool],
+    tool: str,
+    max_delay: float = 1.0,
+    workers: int = 0,
+    outputs: tuple[Path, ...] = (),
 ) -> dict:
     """
-    Start ``sb3-wm ARGS``, SIGKILL it a random delay after ``milestone()`` holds, and check that its worker
-    processes (at least ``workers`` of them, when it had not finished) are gone 5 s later.
+    Start ``sb3-wm ARGS``, SIGKILL it a random delay after ``milestone()`` holds, and check that the kill landed
+    before the run finished and that its worker processes (at least ``workers`` of them) are gone 5 s later. A run
+    that finished before its kill proves nothing about resuming: its ``outputs`` are removed and it is started
+    again with a quarter of the delay, up to 3 times, after which the test fails.
     """
+    for attempt in range(3):
+        record = _kill_once(args, milestone, tool, max_delay / 4**attempt, workers)
+        if not record["finished_first"]:
+            return {**record, "attempts": attempt + 1}
+        for path in outputs:
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
+    raise AssertionError(f"{tool}: finished before each of 3 kills; the kill never landed mid-run")
+
+
+def _kill_once(args: list[str], milestone: Callable[[], bool], tool: str, max_delay: float, workers: int) -> dict:
     process = subprocess.Popen(cli(*args), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     seen: set[int] = set()  # every child observed, since workers that finished their share may exit before the kill
 
@@ -200,7 +221,8 @@ EVALUATE = ["evaluate", "--episodes", "4", "--max-steps", "30", "--workers", "2"
 
 def test_killed_collect_resumes_to_the_same_rollouts(reference, tmp_path):
     out = tmp_path / "data"
-    record = kill_mid_run([*COLLECT, "--out", out], lambda: any(out.glob("rollout_*.npz")), "collect", workers=2)
+    started = lambda: any(out.glob("rollout_*.npz"))  # noqa: E731
+    record = kill_mid_run([*COLLECT, "--out", out], started, "collect", workers=2, outputs=(out,))
     run(*COLLECT, "--out", out)
     names = sorted(p.name for p in reference["data"].glob("rollout_*.npz"))
     assert sorted(p.name for p in out.glob("rollout_*.npz")) == names
@@ -214,7 +236,8 @@ def test_killed_collect_resumes_to_the_same_rollouts(reference, tmp_path):
 def test_killed_train_vae_resumes_bit_for_bit(reference, tmp_path):
     out = tmp_path / "vae.pt"
     last = tmp_path / "vae.last.pt"
-    record = kill_mid_run([*VAE, "--data", reference["data"], "--out", out], last.exists, "train-vae")
+    outputs = (out, last, tmp_path / "vae.csv")
+    record = kill_mid_run([*VAE, "--data", reference["data"], "--out", out], last.exists, "train-vae", outputs=outputs)
     run(*VAE, "--data", reference["data"], "--out", out)
     assert_same_checkpoint(reference["vae"], out)
     assert_same_checkpoint(reference["root"] / "vae.last.pt", last)
@@ -228,7 +251,7 @@ def test_killed_train_mdrnn_resumes_bit_for_bit(reference, tmp_path):
     args = [*MDRNN, "--data", reference["data"], "--vae", reference["vae"], "--out", out]
     args += ["--cache-dir", tmp_path / "cache"]
     milestone = lambda: last.exists() or any((tmp_path / "cache").rglob("rollout_*.npz"))  # noqa: E731
-    record = kill_mid_run(args, milestone, "train-mdrnn")
+    record = kill_mid_run(args, milestone, "train-mdrnn", outputs=(out, last, tmp_path / "cache"))
     run(*args)
     assert_same_checkpoint(reference["wm"], out)
     assert_same_checkpoint(reference["root"] / "wm.last.pt", last)
@@ -238,7 +261,7 @@ def test_killed_train_mdrnn_resumes_bit_for_bit(reference, tmp_path):
 def test_killed_train_cmaes_resumes_bit_for_bit(reference, tmp_path):
     out = tmp_path / "agent"
     args = [*CMAES, "--wm", reference["wm"], "--out", out]
-    record = kill_mid_run(args, (out / "es_state.pkl").exists, "train cmaes", max_delay=2.0)
+    record = kill_mid_run(args, (out / "es_state.pkl").exists, "train cmaes", max_delay=2.0, outputs=(out,))
     run(*args)
     for name in ("controller.npz", "best_model.npz", "best_candidate.npz"):
         assert_same_arrays(reference["agent"] / name, out / name)
@@ -255,7 +278,8 @@ def test_killed_evaluate_resumes_with_the_same_returns(reference, tmp_path):
     def one_episode_done() -> bool:
         return progress.is_file() and len(progress.read_text().splitlines()) >= 2
 
-    record = kill_mid_run([*EVALUATE, reference["agent"], "--out", out], one_episode_done, "evaluate", 0.5, workers=2)
+    args = [*EVALUATE, reference["agent"], "--out", out]
+    record = kill_mid_run(args, one_episode_done, "evaluate", 0.5, workers=2, outputs=(out, progress))
     run(*EVALUATE, reference["agent"], "--out", out)
     result, expected = json.loads(out.read_text()), json.loads((reference["root"] / "eval.json").read_text())
     assert (result["seeds"], result["returns"], result["lengths"]) == (
@@ -264,6 +288,7 @@ def test_killed_evaluate_resumes_with_the_same_returns(reference, tmp_path):
         expected["lengths"],
     )
     assert not progress.exists()
+    assert result["resumed_episodes"] >= 1  # the episodes played before the kill were read back, not played again
     log_fault({**record, "same_as_uninterrupted": True, "resumed_episodes": result["resumed_episodes"]})
 
 
@@ -353,7 +378,8 @@ def test_killed_pipeline_resumes_to_the_same_results(tmp_path):
     reference, resumed = tmp_path / "reference", tmp_path / "resumed"
     run(*args, "--out", reference)
     stages = resumed / "stages"
-    record = kill_mid_run([*args, "--out", resumed], lambda: len(list(stages.glob("*.json"))) >= 2, "pipeline", 3.0)
+    two_stages = lambda: len(list(stages.glob("*.json"))) >= 2  # noqa: E731
+    record = kill_mid_run([*args, "--out", resumed], two_stages, "pipeline", 3.0, outputs=(resumed,))
     run(*args, "--out", resumed)
     for path in sorted(reference.rglob("*.pt")):
         assert_same_checkpoint(path, resumed / path.relative_to(reference))
