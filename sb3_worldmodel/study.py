@@ -288,14 +288,15 @@ def run_study(config: StudyConfig, command: str | None = None) -> tuple[dict[str
 
 
 def _commit() -> str | None:
-    """The git commit of the package's checkout (with ``-dirty`` for uncommitted changes), None outside git."""
+    """The git commit of the package's checkout, with ``-dirty`` where its code (the package, train/, pyproject.toml)
+    has uncommitted changes; None outside git."""
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            ["git", "-C", str(root), "status", "--porcelain", "--", "sb3_worldmodel", "train", "pyproject.toml"],
             capture_output=True,
             text=True,
             check=True,
