@@ -222,13 +222,21 @@ def check_adoptable(agent_dir: str, algo: str) -> int:
     """
     The run seed of an agent folder a study adopts.
 
-    :raises UserError: not an agent folder, not finished training, or an agent of another algorithm
+    A run stopped before its end (status ``interrupted``) is adopted with its model-selection winner so far, and
+    the result file records its status; a folder with no such model yet is refused.
+
+    :raises UserError: not an agent folder, no model-selection winner yet, or an agent of another algorithm
     """
     from sb3_worldmodel.agents.folder import read_agent_info
 
-    info = read_agent_info(resolve_path(agent_dir))
-    if info.get("status") != "done":
-        raise UserError(f"adopted agent folder '{agent_dir}': training not finished (status {info.get('status')})")
+    folder = resolve_path(agent_dir)
+    info = read_agent_info(folder)
+    best = info.get("files", {}).get("best")
+    if info.get("status") != "done" and (best is None or not (folder / best).is_file()):
+        raise UserError(
+            f"adopted agent folder '{agent_dir}': training not finished (status {info.get('status')}) and no "
+            "model-selection winner yet"
+        )
     if info.get("algo") != algo:
         raise UserError(f"adopted agent folder '{agent_dir}': a {info.get('algo')} agent, not {algo}")
     return int(info.get("seed", 0))
@@ -347,6 +355,7 @@ def study_result(config: StudyConfig, records: list[dict[str, Any]], command: st
                 "agent_dir": record["agent_dir"],
                 "adopted": record["adopted"],
                 "model_sha256": evaluation.get("model_sha256"),
+                "status": info.get("status"),
                 "agent_env_frames": info.get("env_frames"),
                 "agent_train_frames": progress.get("train_frames"),
                 "train_seconds": record["train_seconds"],

@@ -150,7 +150,7 @@ def test_adopted_runs_are_scored_not_trained(study, recipe, wm_path, tmp_path):
     adopting, _ = run_study(config, command="test")
     assert (adopted / "agent.json").stat().st_mtime_ns == before and not (tmp_path / "adopting" / "run-1").exists()
     (run,) = adopting["runs"]
-    assert run["adopted"] and run["seed"] == 1 and run["train_seconds"] is None
+    assert run["adopted"] and run["seed"] == 1 and run["train_seconds"] is None and run["status"] == "done"
     assert run["returns"] == result["runs"][1]["returns"]
     with pytest.raises(UserError, match="a cmaes agent, not ppo"):
         run_study(StudyConfig(**{**config.__dict__, "algo": "ppo"}))
@@ -164,8 +164,9 @@ def test_study_errors_are_one_line(study, recipe, wm_path, tmp_path):
     half = tmp_path / "half"
     shutil.copytree(path.parent / "run-0", half)
     info = json.loads((half / "agent.json").read_text())
-    (half / "agent.json").write_text(json.dumps({**info, "status": "training"}))
-    with pytest.raises(UserError, match="training not finished"):
+    (half / "agent.json").write_text(json.dumps({**info, "status": "interrupted"}))
+    (half / info["files"]["best"]).unlink()
+    with pytest.raises(UserError, match="training not finished .* no model-selection winner"):
         run_study(StudyConfig(recipe, str(tmp_path / "s"), world_model=wm_path, runs=1, adopt=[str(half)]))
     with pytest.raises(UserError, match="2 folders to adopt but only 1 runs"):
         StudyConfig(recipe, str(tmp_path / "s"), world_model=wm_path, runs=1, adopt=[str(half), str(half)])
