@@ -41,9 +41,9 @@ RUN_TASK_TIMEOUT = 7 * 24 * 3600.0
 class StudyConfig:
     """One recipe, N independent runs, each scored on one split (``sb3-wm study``)."""
 
-    recipe: str
-    """Agent config: a shipped name (``train/agents/NAME.yaml``) or a YAML file; its ``algo`` key names the
-    algorithm."""
+    recipe: str | dict[str, Any]
+    """Agent config: a shipped name (``train/agents/NAME.yaml``) or a YAML file, whose ``algo`` key names the
+    algorithm, or a dict of settings (then ``algo`` must be given)."""
     out: str
     """Study folder: one agent folder per run, their evaluations and ``study.json``."""
     world_model: str | None = None
@@ -79,6 +79,8 @@ class StudyConfig:
     """Ray: the cluster to join (None: ``$RAY_ADDRESS``, else a local Ray instance)."""
     overrides: dict[str, Any] = field(default_factory=dict)
     """Config fields that win over the recipe (e.g. ``timesteps``), as ``sb3-wm train`` flags do."""
+    device: str = "auto"
+    """Torch device of training ("auto": CUDA when available)."""
     progress_bar: bool = True
     """Progress display of each training run and evaluation."""
 
@@ -98,12 +100,15 @@ class StudyConfig:
         from sb3_worldmodel.agents.registry import check_algo
 
         if self.algo is None:
+            if isinstance(self.recipe, dict):
+                raise UserError("a study of a dict of settings needs its algo")
             self.algo = recipe_algo(self.recipe)
         check_algo(self.algo)
 
     def title(self) -> str:
         on = "pixels" if self.pixels else os.fspath(self.world_model).removeprefix("pretrained:")
-        return self.name or f"{Path(self.recipe).stem} on {on}"
+        recipe = self.algo if isinstance(self.recipe, dict) else Path(self.recipe).stem
+        return self.name or f"{recipe} on {on}"
 
 
 def recipe_algo(recipe: str) -> str:
@@ -179,6 +184,7 @@ def run_one(config: StudyConfig, seed: int, adopted: str | None) -> dict[str, An
                 pixels=config.pixels,
                 config=config.recipe,
                 seed=seed,
+                device=config.device,
                 progress_bar=config.progress_bar,
                 **config.overrides,
             )

@@ -286,3 +286,31 @@ def test_an_unreadable_time_so_far_is_reported_and_left_out(tmp_path, capsys):
     assert "train-vae-wm1.unfinished: unreadable" in capsys.readouterr().out
     record = json.loads((tmp_path / "stages" / "train-vae-wm1.json").read_text())
     assert record["calls"] == 1 and record["seconds"] < 12
+
+
+def test_runs_above_one_add_a_test_split_study_per_agent_that_fills_its_table1_cell(tmp_path):
+    from sb3_worldmodel.pipeline.stages import run_pipeline
+    from sb3_worldmodel.results import write_results_page
+    from sb3_worldmodel.study import read_study
+
+    settings = tmp_path / "tiny.yaml"
+    settings.write_text(
+        "workers: 1\nwm1_rollouts: 2\nrollout_max_steps: 20\neval_episodes: 2\neval_max_episode_steps: 15\nruns: 2\n"
+        "vae: {epochs: 1, batch_size: 16, val_fraction: 0.5, tensorboard: false}\n"
+        "mdrnn: {epochs: 1, seq_len: 8, batch_size: 4, val_fraction: 0.5, tensorboard: false}\n"
+        "agents:\n  cmaes: {generations: 1, popsize: 3, eval_every: 1, eval_episodes: 1, max_episode_steps: 15,"
+        " workers: 0}\n"
+    )
+    out = tmp_path / "run"
+    run_pipeline("smoke", settings, out, experiments=[2], progress=False)
+    study = read_study(out / "studies" / "cmaes-wm1" / "study.json")
+    assert study["table1_column"] == "WM1" and study["split"] == "test" and study["algo"] == "cmaes"
+    assert [(r["seed"], r["adopted"]) for r in study["runs"]] == [(0, True), (1, False)]
+    validation = json.loads((out / "agents" / "cmaes-wm1" / "eval.json").read_text())
+    assert validation["split"] == "validation" and study["runs"][0]["model_sha256"] == validation["model_sha256"]
+    page = tmp_path / "page.md"
+    page.write_text("<!-- results:table1 -->\n<!-- /results:table1 -->\n")
+    shutil.copy(out / "studies" / "cmaes-wm1" / "study.json", tmp_path / "cell.json")
+    write_results_page(tmp_path, page, figure=None)
+    cma_row = next(line for line in page.read_text().splitlines() if line.startswith("| CMA-ES"))
+    assert cma_row.split(" | ")[3].startswith(f"[{study['summary']['mean']['value']:.1f} [") and "n = 2" in cma_row

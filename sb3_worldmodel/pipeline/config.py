@@ -86,6 +86,10 @@ class PipelineConfig:
     collects WM2's data keeps ``agents``)."""
     eval_episodes: Positive[int] = 100
     """Episodes of each final evaluation (fixed seeds 1,000,000 ...; Table I: 100)."""
+    runs: Positive[int] = 1
+    """Training runs per agent of Table I. 1: the agent, evaluated on the validation split. N > 1: also a study
+    (``sb3-wm study``) of N runs, the agent the first of them, each scored on the test split over
+    ``eval_episodes`` into ``studies/AGENT/study.json``, which fills Table I's cell in ``sb3-wm results``."""
     eval_max_episode_steps: Positive[int] | None = None
     """Cut evaluation episodes after this many steps (None: CarRacing's 1000). For smoke runs only."""
     device: str = "auto"

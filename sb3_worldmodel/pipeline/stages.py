@@ -260,7 +260,40 @@ class Pipeline:
 
         self._stage(f"train-{agent_dir.name}", run_train)
         self._stage(f"evaluate-{agent_dir.name}", run_evaluate)
+        if self.config.runs > 1:
+            self._study(algo, column, world_model, agent_dir, overrides)
         return agent_dir
+
+    def _study(self, algo: str, column: str, world_model: Path | None, agent_dir: Path, overrides: dict) -> None:
+        """The agent's recipe over ``runs`` training runs (the agent the first), scored on the test split."""
+        from sb3_worldmodel.study import StudyConfig, run_study
+
+        study = StudyConfig(
+            recipe=overrides,
+            out=str(self.run_dir / "studies" / agent_dir.name),
+            world_model=None if world_model is None else str(world_model),
+            pixels=world_model is None,
+            algo=algo,
+            runs=self.config.runs,
+            first_seed=self.config.seed,
+            episodes=self.config.eval_episodes,
+            adopt=[str(agent_dir)],
+            name=f"{agent_dir.name} ({self.config.preset} preset)",
+            table1_column={"baseline": "baseline", "wm1": "WM1", "wm2": "WM2"}[column],
+            eval_max_episode_steps=self.config.eval_max_episode_steps,
+            eval_workers=self.config.workers,
+            backend="ray" if self.config.backend == "ray" else "process",
+            ray_address=self.config.ray_address,
+            device=self.config.device,
+            progress_bar=self.progress,
+        )
+
+        def run() -> tuple[None, str]:
+            result, path = run_study(study, command=f"sb3-wm pipeline --preset {self.config.preset}")
+            summary = result["summary"]
+            return None, f"{summary['runs']} runs, test-split mean {summary['mean']['value']:.1f} -> {path}"
+
+        self._stage(f"study-{agent_dir.name}", run)
 
     # --- the whole run -----------------------------------------------------------------------------------------
     def run(self) -> Path:

@@ -12,3 +12,4 @@ agents:
   ppo: {timesteps: 250000, n_envs: 16}
   ddpg: {timesteps: 500000, n_envs: 16}
 eval_episodes: 100
+runs: 3                    # each Table I cell over 3 training runs (sb3-wm study), scored on the test split
