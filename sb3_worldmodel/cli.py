@@ -117,8 +117,17 @@ def _bench(args: argparse.Namespace) -> None:
     "bench", "Measure env steps/s (stock vs fast), world-model wrapper cost, encode, collection and VAE training speed."
 )
 def _register_bench(parser: argparse.ArgumentParser) -> None:
+    from sb3_worldmodel.bench_sections import SECTION_HELP
+
     parser.set_defaults(handler=_bench)
-    parser.add_argument("--sections", nargs="+", help="run only these sections (default: all)")
+    listed = "; ".join(f"{name}: {what}" for name, what in SECTION_HELP.items())
+    parser.add_argument(
+        "--sections",
+        nargs="+",
+        choices=list(SECTION_HELP),
+        metavar="SECTION",
+        help=f"run only these sections (default: all). {listed}",
+    )
     parser.add_argument("--quick", action="store_true", help="fewer steps and repeats: a smoke run, noisier figures")
     parser.add_argument("--out", help="also write the markdown table to this file")
 

@@ -55,3 +55,17 @@ def test_bench_cmaes_section_compares_lockstep_batches_with_one_at_a_time():
     report = run_bench(["cmaes"], quick=True)
     assert [row.name for row in report.rows] == ["one at a time", "4 in lock-step", "1 env", "4 envs in turn"]
     assert all(row.value > 0 for row in report.rows) and report.rows[0].note == "1.00x one at a time"
+
+
+def test_bench_help_lists_every_section_with_what_it_measures(capsys):
+    import pytest
+
+    from sb3_worldmodel.bench import SECTIONS
+    from sb3_worldmodel.bench_sections import SECTION_HELP
+    from sb3_worldmodel.cli import main
+
+    assert list(SECTION_HELP) == list(SECTIONS)
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert all(f"{name}: {what}" in help_text for name, what in SECTION_HELP.items())

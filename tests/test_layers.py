@@ -26,7 +26,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("evaluate", "play", "curves"),  # sb3-wm evaluate, play, curves
     ("study", "results"),  # sb3-wm study, results
     ("pipeline",),  # config, stages, report
-    ("bench",),  # every benchmark
+    ("bench", "bench_sections"),  # every benchmark
     ("cli",),  # sb3-wm
 ]
 """Bottom to top: the first part of a module's name below the package picks its layer."""
