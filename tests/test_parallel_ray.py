@@ -252,7 +252,7 @@ def test_study_on_ray_runs_one_task_per_run_and_equals_local(wm_path, tmp_path):
 
     recipe = tmp_path / "tiny.yaml"
     recipe.write_text("algo: cmaes\nmax_episode_steps: 20\neval_episodes: 1\npopsize: 3\nsigma0: 1.0\nworkers: 0\n")
-    common = {"world_model": wm_path, "runs": 2, "episodes": 2, "eval_max_episode_steps": 30, "eval_workers": 0}
+    common = {"world_model": wm_path, "runs": 3, "episodes": 2, "eval_max_episode_steps": 30, "eval_workers": 0}
     common |= {"overrides": {"generations": 1}, "progress_bar": False}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as in a Ray actor: the same float sums, the same episodes
@@ -261,7 +261,7 @@ def test_study_on_ray_runs_one_task_per_run_and_equals_local(wm_path, tmp_path):
     finally:
         torch.set_num_threads(threads)
     on_ray, path = run_study(StudyConfig(str(recipe), str(tmp_path / "ray"), backend="ray", **common), command="ray")
-    assert [r["seed"] for r in on_ray["runs"]] == [0, 1]
+    assert [r["seed"] for r in on_ray["runs"]] == [0, 1, 2]  # three runs on two actors
     assert [r["returns"] for r in on_ray["runs"]] == [r["returns"] for r in local["runs"]]
     assert [r["model_sha256"] for r in on_ray["runs"]] == [r["model_sha256"] for r in local["runs"]]
     assert on_ray["summary"] == local["summary"] and json.loads(path.read_text())["command"] == "ray"
