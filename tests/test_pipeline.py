@@ -314,3 +314,13 @@ def test_runs_above_one_add_a_test_split_study_per_agent_that_fills_its_table1_c
     write_results_page(tmp_path, page, figure=None)
     cma_row = next(line for line in page.read_text().splitlines() if line.startswith("| CMA-ES"))
     assert cma_row.split(" | ")[3].startswith(f"[{study['summary']['mean']['value']:.1f} [") and "n = 2" in cma_row
+
+
+def test_the_solve_preset_trains_its_wm2_controller_with_cmaes_pop24():
+    import dataclasses
+
+    from sb3_worldmodel.agents.registry import load_config
+    from sb3_worldmodel.pipeline.config import load_pipeline_config
+
+    solve = load_config("cmaes", load_pipeline_config("solve").agent_settings("cmaes", "wm2"))
+    assert solve == dataclasses.replace(load_config("cmaes", "cmaes_pop24"), batch_episodes=4)

@@ -19,6 +19,7 @@ agents:
   cmaes: {generations: 25, popsize: 16, trials: 1, max_episode_steps: 500, eval_every: 5, eval_episodes: 4,
           batch_episodes: 4}
 wm2_agents:
-  cmaes: {generations: 40, popsize: 24, trials: 2, max_episode_steps: null, no_progress_patience: 100,
-          skipped_tile_penalty: 30.0, eval_every: 10, eval_episodes: 10, batch_episodes: 4}
+  # cmaes_pop24, 4 episodes per lock-step batch instead of its 8 (more batches keep 12 workers busy; the returns
+  # depend on the batch size, so it stays as the preset's run measured it)
+  cmaes: {config: cmaes_pop24, batch_episodes: 4}
 eval_episodes: 100
