@@ -1,7 +1,6 @@
 # CrossQ on [z, h] with sac_nstep3's settings (`sb3-wm train crossq --config crossq_nstep3`): SAC's recipe without
 # target critics (so without tau), with batch renormalisation in actor and critics and Adam's beta1 at 0.5.
-# Not in the paper; docs/results.md gives what it measured: over three seeds 798.2, 827.8 and 780.3, a mean of
-# 802.1 (sac_nstep3 on the same seeds: 854.1, 808.9 and 779.1, a mean of 814.0).
+# Not in the paper; docs/experiments/crossq.md gives what it measured.
 algo: crossq
 
 timesteps: 150000          # decisions: 300,000 frames

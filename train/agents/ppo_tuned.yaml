@@ -1,20 +1,19 @@
 # PPO on [z, h] with settings that suit SB3 rather than the paper's (`sb3-wm train ppo --config ppo_tuned`).
 # Starting point: RL Baselines3 Zoo's CarRacing PPO (gSDE, long rollouts, 10 epochs, linear learning rate),
-# on 8 envs. Every lever below is a documented setting of PPOConfig; docs/results.md lists what each one measured.
+# on 8 envs. Every lever below is a documented setting of PPOConfig; docs/experiments/ppo.md lists what each one measured.
 algo: ppo
 
-timesteps: 300000          # the learning rate falls linearly to 0 here; 3 runs: 879.3 mean over 100 episodes (at
-                           # log_std_init -2.0: 801.5, and 658.6 at 150000; 500000 on seed 2 alone: 750.3 against 609.2)
-n_envs: 8                  # 4 on seed 1: 276.0 on 30 tracks at 100k against 371.2 (results.md)
+timesteps: 300000          # the learning rate falls linearly to 0 here
+n_envs: 8
 n_steps: 512               # rollout 512 x 8 = 4096 steps per update (the paper: 20 x 16)
-batch_size: 128            # 256 over 3 seeds at 150k: 650.1 mean over 100 episodes against 658.6 (results.md)
-n_epochs: 10               # 5 was tried on seeds 1 and 2: better on one, worse on the other (results.md)
+batch_size: 128
+n_epochs: 10
 learning_rate: 3.0e-4
 lr_schedule: linear        # 3e-4 -> 0 over the run
 gamma: 0.99
 gae_lambda: 0.95
 ent_coef: 0.0
-clip_range: 0.2            # constant: decay 1.0; 0.1 on seed 1: 488.6 on 30 tracks at 100k against 371.2
+clip_range: 0.2            # constant: decay 1.0
 clip_range_min: 0.2
 clip_range_decay: 1.0
 vf_coef: 0.5
@@ -22,10 +21,10 @@ max_grad_norm: 0.5
 
 use_sde: true              # gSDE: exploration noise that depends on the state, smooth within a rollout
 sde_sample_freq: 4         # new exploration matrix every 4 steps
-log_std_init: -3.0         # gSDE's small initial noise (std 0.05): 3 runs 839.4, 893.4, 905.2; at -2.0 896.2, 899.2, 609.2
-squash_output: false       # true (tanh, with action_map: clip_brake) on seed 2: 319.4 against 609.2 (results.md)
+log_std_init: -3.0         # gSDE's small initial noise (std 0.05)
+squash_output: false       # no tanh on the mean action
 
-normalize_reward: false    # no VecNormalize on the rewards: seed 0 checked 317 at 100k steps with it, 795 without (results.md)
+normalize_reward: false    # no VecNormalize on the rewards
 no_progress_patience: 100  # training only: end an episode after 100 steps without a new tile ...
 no_progress_penalty: 100.0 # ... with a penalty of 100 on its last step, so that stopping is not a cheap way out
 

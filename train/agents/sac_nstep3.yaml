@@ -1,7 +1,6 @@
 # SAC on [z, h] as sac_repeat2 with 3-step returns (`sb3-wm train sac --config sac_nstep3`): each critic target sums
-# up to 3 decisions' rewards before it bootstraps, for 150,000 decisions. Not in the paper; docs/results.md gives
-# what it measured: over three seeds 854.1, 808.9 and 779.1, a mean of 814.0 (at 100,000 decisions 793.1, against
-# sac_repeat2's 740.1).
+# up to 3 decisions' rewards before it bootstraps, for 150,000 decisions. Not in the paper; docs/experiments/sac.md
+# gives what it measured.
 algo: sac
 base: sac_repeat2          # every other setting as there
 

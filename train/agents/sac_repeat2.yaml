@@ -3,8 +3,7 @@
 algo: sac
 base: sac_tuned            # every other setting as there
 
-timesteps: 100000          # decisions (SB3's steps): 200,000 frames (at 50,000 the three seeds averaged 634.4)
+timesteps: 100000          # decisions (SB3's steps): 200,000 frames
 action_repeat: 2           # part of the agent: selection, evaluate, play and collect repeat too
 # With 2 frames a decision, gamma 0.99 is about 0.995 per frame; no_progress_patience (100 frames) is 50
-# decisions and eval_every counts decisions. target_entropy stays SB3's auto (-3); -6.0 on seeds 0 and 2 scored
-# 633.4 and 731.6 against 634.7 and 691.7.
+# decisions and eval_every counts decisions. target_entropy stays SB3's auto (-3).
