@@ -99,11 +99,8 @@ def _register_info(parser: argparse.ArgumentParser) -> None:
 
 # --- bench -----------------------------------------------------------------------------------------------------
 def _bench(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.bench import SECTIONS, run_bench
+    from sb3_worldmodel.bench import run_bench
 
-    unknown = sorted(set(args.sections or []) - set(SECTIONS))
-    if unknown:
-        raise UserError(f"--sections: unknown section(s) {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
     if args.out:
         check_output_file(args.out, f"--out '{args.out}'")
     markdown = run_bench(args.sections, quick=args.quick).to_markdown()

@@ -56,6 +56,11 @@ def _minutes(seconds: list[float | None]) -> str:
     return f"{np.mean(known) / 60:.0f} min"
 
 
+def _link(path: Path, page_dir: Path) -> str:
+    """``path`` as a page in ``page_dir`` links to it."""
+    return os.path.relpath(path, page_dir).replace(os.sep, "/")
+
+
 def _estimate(interval: Interval, runs: int) -> str:
     # One run gives a bootstrap over runs nothing to resample: no interval, said so.
     return interval.text() if runs > 1 else f"{interval.value:.1f} (1 run)"
@@ -73,7 +78,7 @@ def studies_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) ->
         runs = study["runs"]
         frames = [r["agent_env_frames"] for r in runs if r.get("agent_env_frames") is not None]
         wm_frames = (study.get("world_model") or {}).get("data_frames")
-        link = os.path.relpath(path, page_dir).replace(os.sep, "/")
+        link = _link(path, page_dir)
         lines.append(
             f"| {study['name']} | {study['algo']} | {study['split']} | {summary.runs} "
             f"| {_frames(np.mean(frames) if frames else None)} | {_frames(wm_frames) if study['world_model'] else '-'} "
@@ -107,7 +112,7 @@ def shipped_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) ->
         names = [r["agent_dir"] for r in runs]
         validation = [manifest.get(n.removeprefix(PRETRAINED_PREFIX), {}).get("score", {}).get("mean") for n in names]
         frames = [r.get("agent_env_frames") for r in runs]
-        link = os.path.relpath(path, page_dir).replace(os.sep, "/")
+        link = _link(path, page_dir)
         lines.append(
             f"| {', '.join(f'`{n}`' for n in names)} | {study['algo']} "
             f"| [{summary.mean.value:.1f} ({summary.iqm.value:.1f})]({link}) | {summary.tail_share:.0%} "
@@ -136,7 +141,7 @@ def table1(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
             else:
                 path, study = found
                 summary = ScoreSummary.from_dict(study["summary"])
-                link = os.path.relpath(path, page_dir).replace(os.sep, "/")
+                link = _link(path, page_dir)
                 ours = (
                     f"[{_estimate(summary.mean, summary.runs)}]({link}), n = {summary.runs}, worst {summary.worst:.0f}"
                 )

@@ -23,7 +23,7 @@ from typing import Any
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import check_output_dir, file_sha256, read_yaml, resolve_path, write_json
+from sb3_worldmodel.files import check_output_dir, check_output_file, file_sha256, read_yaml, resolve_path, write_json
 from sb3_worldmodel.parallel.backend import BackendConfig
 from sb3_worldmodel.seeds import TEST, TRAINING, get_split
 from sb3_worldmodel.stats import ScoreSummary, summarize
@@ -143,6 +143,19 @@ def _run_file(out: Path, seed: int) -> Path:
     return out / f"run-{seed}.json"
 
 
+def _read_train_seconds(path: Path) -> float | None:
+    """The training wall time a run's record holds so far; None where there is none, or it is unreadable
+    (reported: the time of the earlier calls is then unknown, the run itself is not lost)."""
+    if not path.is_file():
+        return None
+    try:
+        seconds = json.loads(path.read_text())["train_seconds"]
+        return None if seconds is None else float(seconds)
+    except (OSError, ValueError, KeyError, TypeError):
+        print(f"'{path}': unreadable run record, its training time so far is not counted", file=sys.stderr)
+        return None
+
+
 def _read_evaluation(path: Path) -> dict[str, Any] | None:
     """A run's evaluation JSON; None where there is none, or it is unreadable (reported: it is scored again)."""
     if not path.is_file():
@@ -169,9 +182,8 @@ def run_one(config: StudyConfig, seed: int, adopted: str | None) -> dict[str, An
 
     out = Path(config.out)
     record_path = _run_file(out, seed)
-    previous = json.loads(record_path.read_text()) if record_path.is_file() else {}
     agent_dir = resolve_path(adopted) if adopted else out / f"run-{seed}"
-    train_seconds = previous.get("train_seconds")
+    train_seconds = _read_train_seconds(record_path)
     if adopted:
         check_adoptable(adopted, config.algo)
     elif read_status(agent_dir) != "done":
@@ -212,9 +224,7 @@ def run_one(config: StudyConfig, seed: int, adopted: str | None) -> dict[str, An
         )
         evaluation = _read_evaluation(eval_path)
     where = adopted if adopted else os.path.relpath(agent_dir, out)
-    record = RunRecord(seed, where, adopted is not None, train_seconds, evaluation)
-    write_json(record_path, {"seed": seed, "train_seconds": train_seconds, "done": True})
-    return asdict(record)
+    return asdict(RunRecord(seed, where, adopted is not None, train_seconds, evaluation))
 
 
 def read_status(agent_dir: Path) -> str | None:
@@ -267,8 +277,6 @@ def run_study(config: StudyConfig, command: str | None = None) -> tuple[dict[str
     out = check_output_dir(config.out, f"--out '{config.out}'")
     out.mkdir(parents=True, exist_ok=True)
     if config.result is not None:
-        from sb3_worldmodel.files import check_output_file
-
         check_output_file(config.result, f"--result '{config.result}'")
     items: list[tuple[int, str | None]] = [(check_adoptable(path, config.algo), path) for path in config.adopt]
     taken = {seed for seed, _ in items}

@@ -239,3 +239,13 @@ def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
     assert rows["| PPO"][::2] == ["not run"] * 3 and rows["| DDPG"][::2] == ["not run"] * 3
     with pytest.raises(UserError, match="table1_column: 'WM3'"):
         StudyConfig(**{**study[0].__dict__, "table1_column": "WM3"})
+
+
+def test_a_corrupt_run_record_is_reported_and_the_run_kept(study, tmp_path, capsys):
+    config, result, path = study
+    out = tmp_path / "copy"
+    shutil.copytree(path.parent, out)
+    (out / "run-0.json").write_text('{"train_sec')
+    again, _ = run_study(StudyConfig(**{**config.__dict__, "out": str(out)}), command="test")
+    assert "unreadable run record" in capsys.readouterr().err
+    assert again["runs"][0]["returns"] == result["runs"][0]["returns"] and again["runs"][0]["train_seconds"] is None
