@@ -187,41 +187,78 @@ class _one_line_warnings:
         self._catcher.__exit__(*exc_info)
 
 
+def _train_flag_fields() -> list[str]:
+    """The config fields with an ``sb3-wm train`` flag: those of every algorithm, then each algorithm's own."""
+    from sb3_worldmodel.agents.registry import ALGORITHMS, COMMON_FLAG_FIELDS
+
+    names = [*COMMON_FLAG_FIELDS]
+    for record in ALGORITHMS.values():
+        names += [name for name in record.flag_fields if name not in names]
+    return names
+
+
+def _train_flag_algos() -> dict[str, list[str]]:
+    """Each ``sb3-wm train`` flag that only some algorithms take (by its destination), and those algorithms."""
+    from sb3_worldmodel.agents.registry import ALGORITHMS
+
+    def having(name: str) -> list[str]:
+        return [algo for algo, record in ALGORITHMS.items() if name in _field_names(record.config_class)]
+
+    on_backend = [algo for algo, record in ALGORITHMS.items() if record.candidate_backend]
+    algos = {name: having(name) for name in _train_flag_fields()}
+    algos.update(dict.fromkeys(("backend", "ray_address", "task_timeout"), on_backend))
+    return {name: names for name, names in algos.items() if len(names) < len(ALGORITHMS)}
+
+
+def _field_names(cls: type) -> set[str]:
+    import dataclasses
+
+    return {field.name for field in dataclasses.fields(cls)}
+
+
+def _add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """
+    A flag for each config field of :func:`_train_flag_fields`, built from the field: its type, its docstring as
+    help, the algorithms that have it and each one's default.
+    """
+    import typing
+
+    from sb3_worldmodel.agents.registry import ALGORITHMS
+    from sb3_worldmodel.settings import field_docs, value_range
+
+    only = _train_flag_algos()
+    for name in _train_flag_fields():
+        records = [record for record in ALGORITHMS.values() if name in _field_names(record.config_class)]
+        hint = typing.get_type_hints(records[0].config_class, include_extras=True)[name]
+        doc = " ".join(field_docs(records[0].config_class)[name].split()).replace("``", "")
+        doc = doc[0].lower() + doc[1:] if doc[1:2].islower() else doc
+        defaults: dict[Any, list[str]] = {}
+        for record in records:
+            defaults.setdefault(_default(record.config_class, name), []).append(record.name)
+        if len(defaults) == 1:
+            (value,) = defaults
+            default = f"{value}"
+        else:
+            default = ", ".join(f"{value} {'/'.join(names)}" for value, names in defaults.items())
+        prefix = f"{'/'.join(only[name])}: " if name in only else ""
+        parser.add_argument(
+            "--" + name.replace("_", "-"),
+            type=_non_negative_int if getattr(value_range(hint), "low", 1) == 0 else positive_int,
+            metavar=name.split("_")[-1].upper(),
+            help=f"{prefix}{doc} None: the config's (default: {default})",
+        )
+
+
 def _train(args: argparse.Namespace) -> None:
-    from sb3_worldmodel.agents.registry import SB3_ALGOS
+    from sb3_worldmodel.agents.registry import ALGORITHMS
     from sb3_worldmodel.agents.train import train_agent
     from sb3_worldmodel.dream import DreamConfig
 
-    per_algo = {
-        "timesteps": SB3_ALGOS,
-        "n_envs": SB3_ALGOS,
-        "generations": ("cmaes",),
-        "popsize": ("cmaes",),
-        "trials": ("cmaes",),
-        "batch_episodes": ("cmaes",),
-        "workers": ("cmaes",),
-        "backend": ("cmaes",),
-        "ray_address": ("cmaes",),
-        "task_timeout": ("cmaes",),
-    }
-    for name, algos in per_algo.items():
-        if getattr(args, name) is not None and args.algo not in algos:
-            flag = "--" + name.replace("_", "-")
+    for field_name, algos in _train_flag_algos().items():
+        if getattr(args, field_name) is not None and args.algo not in algos:
+            flag = "--" + field_name.replace("_", "-")
             raise UserError(f"{flag} is for {'/'.join(algos)}, not {args.algo}")
-    overrides = {
-        name: getattr(args, name)
-        for name in (
-            "timesteps",
-            "generations",
-            "n_envs",
-            "eval_every",
-            "eval_episodes",
-            "popsize",
-            "trials",
-            "batch_episodes",
-            "workers",
-        )
-    }
+    overrides = {name: getattr(args, name) for name in _train_flag_fields()}
     overrides["max_episode_steps"] = args.max_steps
     if not args.dream and (args.temperature is not None or args.dream_starts is not None):
         raise UserError("--temperature and --dream-starts are for --dream")
@@ -245,7 +282,7 @@ def _train(args: argparse.Namespace) -> None:
             device=args.device,
             progress_bar=not args.no_progress,
             dream=dream,
-            **({"backend": _backend(args)} if args.algo == "cmaes" else {}),
+            **({"backend": _backend(args)} if ALGORITHMS[args.algo].candidate_backend else {}),
             **overrides,
         )
     print(f"agent in {out}; evaluate it with: sb3-wm evaluate {out}")
@@ -257,7 +294,6 @@ def _train(args: argparse.Namespace) -> None:
     "agent on pixels) into an agent folder; rerun the same command to resume.",
 )
 def _register_train(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.agents.configs import CMAESConfig
     from sb3_worldmodel.agents.registry import ALGOS
     from sb3_worldmodel.agents.train import train_agent
     from sb3_worldmodel.dream_config import DreamConfig
@@ -272,39 +308,13 @@ def _register_train(parser: argparse.ArgumentParser) -> None:
         "--pixels", action="store_true", help="pixel baseline: 2 stacked 64x64 grayscale frames (SB3 algorithms)"
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="agent folder to write (or resume)")
-    parser.add_argument(
-        "--timesteps",
-        type=positive_int,
-        metavar="N",
-        help="SB3 algorithms: total env steps; None: the config's (paper: 250000 ppo, 500000 ddpg)",
-    )
-    parser.add_argument(
-        "--generations",
-        type=positive_int,
-        metavar="G",
-        help="cmaes: generations to run; None: the config's (paper: 250)",
-    )
-    parser.add_argument(
-        "--n-envs", type=positive_int, metavar="E", help="SB3 algorithms: parallel envs; None: the config's (paper: 16)"
-    )
+    _add_config_flags(parser)
     parser.add_argument("--seed", type=_non_negative_int, default=_default(train_agent, "seed"), help="run seed")
     parser.add_argument(
         "--config",
         metavar="FILE|NAME",
         help="YAML config over the paper's defaults (its base: key names a config it starts from), or the name "
         "of a shipped one (train/agents/NAME.yaml: " + ", ".join(shipped_names("agents")) + ")",
-    )
-    parser.add_argument(
-        "--eval-every",
-        type=positive_int,
-        metavar="K",
-        help="model selection every K timesteps (cmaes: generations); None: the config's",
-    )
-    parser.add_argument(
-        "--eval-episodes",
-        type=positive_int,
-        metavar="N",
-        help="episodes per model-selection check; None: the config's (paper: 10)",
     )
     parser.add_argument(
         "--max-steps",
@@ -320,24 +330,7 @@ def _register_train(parser: argparse.ArgumentParser) -> None:
         default=_default(train_agent, "device"),
         help="torch device of networks and world model (auto: CUDA if any)",
     )
-    parser.add_argument(
-        "--popsize", type=positive_int, help="cmaes: candidates per generation; None: the config's (paper: 16)"
-    )
-    parser.add_argument("--trials", type=positive_int, help="cmaes: episodes per candidate; None: the config's (1)")
-    parser.add_argument(
-        "--batch-episodes",
-        type=positive_int,
-        metavar="B",
-        help="cmaes: episodes a worker plays in lock-step, one batched world-model call per step (1: one at a "
-        "time); results depend on B, never on --workers; None: the config's "
-        f"({_default(CMAESConfig, 'batch_episodes')})",
-    )
-    parser.add_argument(
-        "--workers",
-        type=_non_negative_int,
-        help="cmaes: worker processes scoring candidates; None: one per core, 0: in-process",
-    )
-    _add_backend_flags(parser, "cmaes: candidate episodes")
+    _add_backend_flags(parser, f"{'/'.join(_train_flag_algos()['backend'])}: candidate episodes")
     parser.add_argument(
         "--dream",
         action="store_true",

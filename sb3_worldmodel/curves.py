@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_worldmodel.agents.folder import read_agent_info
-from sb3_worldmodel.agents.registry import TITLES
+from sb3_worldmodel.agents.registry import ALGORITHMS
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, resolve_path
 
@@ -66,8 +66,9 @@ def read_learning_curve(agent_dir: str | os.PathLike) -> LearningCurve:
     """
     folder = resolve_path(agent_dir)
     info = read_agent_info(folder)
-    label = f"{folder.name} ({TITLES[info['algo']]})"
-    if info["algo"] == "cmaes":
+    record = ALGORITHMS[info["algo"]]
+    label = f"{folder.name} ({record.title})"
+    if record.training_log == "generations.csv":
         selection, generations = folder / "selection.csv", folder / "generations.csv"
         checks, gens = _rows(selection), _rows(generations)
         # a run begun before env steps were counted lacks them in some rows (or the column): drawn per generation

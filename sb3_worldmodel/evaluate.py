@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from sb3_worldmodel.agents.folder import EVAL_SEED, Agent, load_agent, read_agent_info, resolve_world_model
-from sb3_worldmodel.agents.registry import MODEL_FILES
+from sb3_worldmodel.agents.registry import ALGORITHMS
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import (
     PRETRAINED_PREFIX,
@@ -246,7 +246,7 @@ def evaluate_folder(
     identity = {
         "agent_dir": str(Path(agent_dir).resolve()),
         "which": which,
-        "model_sha256": file_sha256(Path(agent_dir) / MODEL_FILES[agent.algo][which]),
+        "model_sha256": file_sha256(Path(agent_dir) / ALGORITHMS[agent.algo].model_files[which]),
         "deterministic": deterministic,
         "max_episode_steps": max_episode_steps,
     }

@@ -14,7 +14,10 @@ A field's range is part of its type, so it is written once, beside the default::
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
+import inspect
 import math
 import os
 import types
@@ -71,6 +74,16 @@ def _strip(hint: Any) -> tuple[Any, Range | None]:
         base, *extras = typing.get_args(hint)
         return base, next((e for e in extras if isinstance(e, Range)), None)
     return hint, None
+
+
+def value_range(hint: Any) -> Range | None:
+    """The :class:`Range` of a setting's type hint (``Positive[int]``, ``NonNegative[int] | None``, ...), if any."""
+    hint, bounds = _strip(hint)
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        options = [option for option in typing.get_args(hint) if option is not type(None)]
+        if len(options) == 1:
+            return bounds or _strip(options[0])[1]
+    return bounds
 
 
 def coerce(name: str, value: Any, hint: Any, where: str) -> Any:
@@ -133,6 +146,35 @@ def validate(settings: Any, where: str | None = None) -> None:
         if f.name.startswith("_"):
             continue
         setattr(settings, f.name, coerce(f.name, getattr(settings, f.name), hints[f.name], where))
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """
+    The docstrings of a settings dataclass's fields (the string below each field), each from the most general
+    class that documents it: what the field means wherever it is used, not a subclass's note on its default.
+    """
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(klass):
+            for name, doc in _own_field_docs(klass).items():
+                docs.setdefault(name, doc)
+    return docs
+
+
+@functools.cache
+def _own_field_docs(cls: type) -> dict[str, str]:
+    """The docstrings of the fields ``cls`` itself declares."""
+    body = ast.parse(inspect.cleandoc("\n" + inspect.getsource(cls))).body[0].body
+    return {
+        statement.target.id: inspect.cleandoc(following.value.value)
+        for statement, following in zip(body, body[1:], strict=False)
+        if isinstance(statement, ast.AnnAssign)
+        and isinstance(statement.target, ast.Name)
+        and isinstance(following, ast.Expr)
+        and isinstance(following.value, ast.Constant)
+        and isinstance(following.value.value, str)
+    }
 
 
 def load_settings(

@@ -143,3 +143,46 @@ def test_evaluate_and_play_act_as_the_agent_says_unless_a_flag_says_otherwise(co
     with pytest.raises(SystemExit):
         parser.parse_args(["run", "--stochastic", "--deterministic"])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_train_flags_are_generated_from_each_algorithms_config_fields():
+    from sb3_worldmodel.agents.registry import ALGORITHMS
+    from sb3_worldmodel.settings import field_docs
+
+    parser = subparsers()["train"]
+    actions = {action.dest: action for action in parser._actions}
+    for record in ALGORITHMS.values():
+        docs = field_docs(record.config_class)
+        for name in record.flag_fields:
+            action = actions[name]
+            assert action.option_strings == ["--" + name.replace("_", "-")]
+            assert docs[name].split()[1] in action.help, (name, action.help)  # the field's own words
+            assert f"{_default_of(record.config_class, name)}" in action.help  # and its default
+    # a flag only some algorithms have says which, and the others refuse it by name
+    assert actions["popsize"].help.startswith("cmaes: candidates per generation")
+    assert actions["timesteps"].help.startswith("crossq/ddpg/ppo/sac/tqc: total env steps")
+    assert actions["workers"].type(0) == 0 and actions["trials"].type("2") == 2
+    with pytest.raises(argparse.ArgumentTypeError):
+        actions["trials"].type("0")
+
+
+def _default_of(cls, name):
+    return next(f.default for f in dataclasses.fields(cls) if f.name == name)
+
+
+def test_no_module_outside_the_registry_asks_for_an_algorithm_by_name():
+    # what differs between algorithms is a field of their record (sb3_worldmodel.agents.registry.Algorithm)
+    import re
+    from pathlib import Path
+
+    import sb3_worldmodel
+
+    package = Path(sb3_worldmodel.__file__).parent
+    dispatch = re.compile(r"""(==|!=|\bin)\s*\(?["'](cmaes|ppo|ddpg|sac|tqc|crossq)["']""")
+    found = [
+        f"{path.relative_to(package)}:{number}: {line.strip()}"
+        for path in sorted(package.rglob("*.py"))
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if dispatch.search(line)
+    ]
+    assert found == []

@@ -269,7 +269,7 @@ def test_collect_with_an_agent(tmp_path, wm_path):
     write_json(agent_dir / agents.AGENT_FILE, agents.folder.new_agent_info("cmaes", agent_dir, config, 0, wm_path))
     rng = np.random.default_rng(0)
     LinearController(rng.normal(0, 0.1, (3, 288)), np.array([0.0, 1.0, 0.0])).save(
-        agent_dir / agents.MODEL_FILES["cmaes"]["best"]
+        agent_dir / agents.ALGORITHMS["cmaes"].model_files["best"]
     )
     out = tmp_path / "rollouts"
     summary = collect_rollouts(

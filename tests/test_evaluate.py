@@ -182,7 +182,7 @@ def test_bad_inputs(cmaes_dir, wm_path, tmp_path, capsys):
     err = _cli_error(["train", "a2c", "--wm", wm_path, "--out", str(tmp_path / "x")], capsys)
     assert "invalid choice: 'a2c'" in err
     err = _cli_error(["train", "cmaes", "--wm", wm_path, "--out", str(tmp_path / "x"), "--timesteps", "5"], capsys)
-    assert err == "sb3-wm train: error: --timesteps is for ppo/ddpg/sac/tqc/crossq, not cmaes"
+    assert err == "sb3-wm train: error: --timesteps is for crossq/ddpg/ppo/sac/tqc, not cmaes"
     err = _cli_error(["train", "cmaes", "--pixels", "--out", str(tmp_path / "x")], capsys)
     assert err.startswith("sb3-wm train: error: cmaes needs --wm")
     err = _cli_error(["train", "ppo", "--wm", str(tmp_path / "no.pt"), "--out", str(tmp_path / "x")], capsys)

@@ -30,7 +30,7 @@ def controller_dir(tmp_path_factory, wm_path):
     write_json(agent_dir / agents.AGENT_FILE, info)
     rng = np.random.default_rng(0)
     controller = LinearController(rng.normal(0, 0.1, (3, 288)), np.array([0.0, 1.0, 0.0]))
-    controller.save(agent_dir / agents.MODEL_FILES["cmaes"]["best"])
+    controller.save(agent_dir / agents.ALGORITHMS["cmaes"].model_files["best"])
     return agent_dir
 
 

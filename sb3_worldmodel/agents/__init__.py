@@ -40,10 +40,9 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "WorldModelExtractor",
         ],
         "sb3_worldmodel.agents.registry": [
+            "ALGORITHMS",
             "ALGOS",
-            "CONFIG_CLASSES",
-            "MODEL_FILES",
-            "TITLES",
+            "Algorithm",
             "load_config",
             "load_policy",
         ],

@@ -37,7 +37,7 @@ from sb3_worldmodel.agents.folder import (
     truncate_csv,
 )
 from sb3_worldmodel.agents.lockstep import batch_slices
-from sb3_worldmodel.agents.registry import MODEL_FILES
+from sb3_worldmodel.agents.registry import CMAES, Algorithm
 from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write, write_json
@@ -119,6 +119,23 @@ def _new_es(n_params: int, config: CMAESConfig, seed: int):
     return cma.CMAEvolutionStrategy(np.zeros(n_params), config.sigma0, options)
 
 
+def train_cmaes_algorithm(
+    algorithm: Algorithm,
+    out_dir: Path,
+    world_model: str | os.PathLike,
+    config: CMAESConfig,
+    *,
+    seed: int,
+    device: Any,
+    progress_bar: bool,
+    backend: BackendConfig | None,
+    dream: DreamConfig | None,
+) -> Path:
+    """:meth:`Algorithm.train <sb3_worldmodel.agents.registry.Algorithm.train>` of CMA-ES: :func:`train_cmaes`.
+    ``device`` is not used: the workers run their world models on the CPU."""
+    return train_cmaes(out_dir, world_model, config, seed=seed, progress_bar=progress_bar, backend=backend, dream=dream)
+
+
 def train_cmaes(
     out_dir: str | os.PathLike,
     world_model: str | os.PathLike,
@@ -158,11 +175,11 @@ def train_cmaes(
             f"{config.popsize}, {config.trials}, {config.generations}, {config.sigma0}"
         )
     workers = _resolve_workers(config, backend)
-    previous = check_resume(out, "cmaes", world_model)
+    previous = check_resume(out, CMAES.name, world_model)
     wm_config = load_world_model(world_model).config
     obs_size, action_dim = wm_config.obs_size, wm_config.action_dim
     n_params = LinearController.n_params(obs_size, action_dim)
-    files = MODEL_FILES["cmaes"]
+    files = CMAES.model_files
 
     state_path = out / STATE_FILE
     if previous is not None and state_path.is_file():

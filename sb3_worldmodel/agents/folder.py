@@ -37,15 +37,12 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_worldmodel._version import __version__
-from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.registry import (
-    ALGOS,
-    MODEL_FILES,
+    ALGORITHMS,
     acting_objects,
     load_config,
-    load_policy,
     saved_model_data,
 )
 from sb3_worldmodel.envs.actions import map_actions
@@ -99,7 +96,7 @@ def read_agent_info(agent_dir: str | os.PathLike) -> dict[str, Any]:
         raise UserError(f"{label}: {AGENT_FILE} is not an sb3-worldmodel agent description")
     if info.get("format_version", 0) > AGENT_FORMAT_VERSION:
         raise UserError(f"{label}: {AGENT_FILE} is of a newer format than this sb3-worldmodel reads; upgrade it")
-    if info.get("algo") not in ALGOS or info.get("obs") not in (OBS_WORLD_MODEL, OBS_PIXELS):
+    if info.get("algo") not in ALGORITHMS or info.get("obs") not in (OBS_WORLD_MODEL, OBS_PIXELS):
         raise UserError(f"{label}: {AGENT_FILE} names an unknown algorithm or observation mode")
     return info
 
@@ -134,7 +131,7 @@ def new_agent_info(
             **final_selection_seeds(config),
             **(extra_seeds or {}),
         },
-        "files": dict(MODEL_FILES[algo]),
+        "files": dict(ALGORITHMS[algo].model_files),
         "status": "running",
         "progress": {},
         "versions": {
@@ -306,7 +303,8 @@ def load_agent(
         raise UserError(f"which: expected 'best' or 'last', got {which!r}")
     agent_dir = resolve_path(agent_dir)
     info = read_agent_info(agent_dir)
-    model_path = agent_dir / MODEL_FILES[info["algo"]][which]
+    record = ALGORITHMS[info["algo"]]
+    model_path = agent_dir / record.model_files[which]
     stats_path = agent_dir / OBS_STATS_FILES[which]
     if candidate is not None:
         which = "candidate"
@@ -322,10 +320,10 @@ def load_agent(
     if info["obs"] == OBS_WORLD_MODEL:
         wm_path = resolve_world_model(info, agent_dir, check_hash)
         world_model = load_world_model(wm_path, device)
-        if info["algo"] in SB3_ALGORITHMS:
+        if record.sb3 is not None:
             _check_observation_size(agent_dir, model_path, _saved_observation_size(model_path), wm_path, world_model)
     custom_objects, normalize = None, None
-    if info["algo"] in SB3_ALGORITHMS:
+    if record.sb3 is not None:
         # Acting needs no pickled object of the model file: the spaces come from the env the agent runs on.
         env = Agent(info, None, world_model).make_env()
         config = load_config(info["algo"], info["config"], f"agent folder '{agent_dir}': agent.json config")
@@ -335,8 +333,8 @@ def load_agent(
         if getattr(config, "normalize_obs", False):
             stats = ObservationStats.load(stats_path, env.observation_space.shape)
             normalize = stats.normalize
-    policy = load_policy(info["algo"], model_path, device, custom_objects)
-    if world_model is not None and info["algo"] not in SB3_ALGORITHMS:
+    policy = record.load(model_path, device, custom_objects)
+    if world_model is not None and record.sb3 is None:
         _check_observation_size(agent_dir, model_path, getattr(policy, "obs_size", None), wm_path, world_model)
     return Agent(info, policy, world_model, agent_dir, which, normalize)
 
@@ -396,7 +394,7 @@ RESUME_FILES = ("es_state.pkl",)
 
 
 def _saved_anything(out_dir: Path, algo: str) -> bool:
-    names = [*MODEL_FILES[algo].values(), *RESUME_FILES]
+    names = [*ALGORITHMS[algo].model_files.values(), *RESUME_FILES]
     return any((out_dir / name).is_file() for name in names)
 
 

@@ -1,48 +1,163 @@
 """
-The algorithms ``sb3-wm train`` knows, by name: each one's settings, model files and how a model file loads.
-CMA-ES is ours (:mod:`.controller`, :mod:`.cmaes`); the SB3 algorithms come from :mod:`.algorithms`.
+The algorithms ``sb3-wm train`` knows, by name, one :class:`Algorithm` record each: its settings, model files,
+training curve, what it trains on, how it trains and how a model file loads. CMA-ES is ours (:mod:`.controller`,
+:mod:`.cmaes`); the SB3 algorithms come from :mod:`.algorithms`. Adding an algorithm is one record here (and, for
+an SB3 one, its entry there); no caller asks for an algorithm by name.
 """
 
 from __future__ import annotations
 
+import importlib
 import importlib.resources
 import io
 import json
 import os
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS
+from sb3_worldmodel.agents.algorithms import SB3_ALGORITHMS, SB3Algorithm
 from sb3_worldmodel.agents.configs import AgentConfig, CMAESConfig
-from sb3_worldmodel.agents.controller import LinearController
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import TRAIN_PACKAGE, atomic_write, read_yaml, shipped_names
 from sb3_worldmodel.settings import load_settings
 
-ALGOS: tuple[str, ...] = ("cmaes", *SB3_ALGORITHMS)
-"""Every algorithm name, CMA-ES first."""
-SB3_ALGOS: tuple[str, ...] = tuple(SB3_ALGORITHMS)
-"""The SB3 (and sb3-contrib) algorithms: the ones that also train on pixels."""
-TITLES: dict[str, str] = {"cmaes": "CMA-ES", **{name: algo.title for name, algo in SB3_ALGORITHMS.items()}}
-"""Names in tables and figures."""
-CONFIG_CLASSES: dict[str, type[AgentConfig]] = {
-    "cmaes": CMAESConfig,
-    **{name: algo.config_class for name, algo in SB3_ALGORITHMS.items()},
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One algorithm of ``sb3-wm train``: everything the package asks of it."""
+
+    name: str
+    """Command-line name: ``sb3-wm train NAME``."""
+    title: str
+    """Name in tables and figures."""
+    config_class: type[AgentConfig]
+    """Its settings, the paper's as defaults."""
+    model_files: dict[str, str]
+    """The model files of its agent folder: "last" (the end of training) and "best" (the model-selection winner)."""
+    trainer: str
+    """Where its training function is, ``module:name`` (imported at first use): called as
+    ``(algorithm, out_dir, world_model, config, seed=, device=, progress_bar=, backend=, dream=)``."""
+    training_log: str
+    """The CSV of its training curve in the agent folder: one row per generation or per training episode."""
+    flag_fields: tuple[str, ...]
+    """Config fields with an ``sb3-wm train`` flag of their own (the fields every algorithm has: see
+    :data:`COMMON_FLAG_FIELDS`)."""
+    on_pixels: bool = False
+    """Whether it also trains on pixels (Table I's baseline column; otherwise that column is the untrained agent)."""
+    candidate_backend: bool = False
+    """Whether it scores candidates on worker processes or Ray actors (``--workers``, ``--backend``)."""
+    sb3: SB3Algorithm | None = None
+    """Its SB3 entry (the class, how the model is built), for an SB3 algorithm."""
+
+    @property
+    def baseline_column(self) -> str:
+        """What Table I's baseline column holds for it: an agent on "pixels", or the "untrained" one."""
+        return "pixels" if self.on_pixels else "untrained"
+
+    def train(
+        self,
+        out_dir: Path,
+        world_model: str | os.PathLike | None,
+        config: AgentConfig,
+        *,
+        seed: int,
+        device: Any,
+        progress_bar: bool,
+        backend: Any,
+        dream: Any,
+    ) -> Path:
+        """Train into ``out_dir`` with a checked config (:func:`sb3_worldmodel.agents.train.train_agent`)."""
+        module, name = self.trainer.split(":")
+        trainer = getattr(importlib.import_module(module), name)
+        return trainer(
+            self,
+            out_dir,
+            world_model,
+            config,
+            seed=seed,
+            device=device,
+            progress_bar=progress_bar,
+            backend=backend,
+            dream=dream,
+        )
+
+    def load(self, path: Path, device: str = "cpu", custom_objects: dict | None = None) -> Any:
+        """
+        The model in one model file: an SB3 model, or the linear controller.
+
+        :param custom_objects: SB3's: entries of the file to replace rather than unpickle (:func:`acting_objects`)
+        """
+        if self.sb3 is None:
+            from sb3_worldmodel.agents.controller import LinearController
+
+            return LinearController.load(path)
+        if custom_objects is not None:
+            # whatever else the file pickled, acting does not read: None rather than unpickled
+            pickled = [
+                key
+                for key, value in saved_model_data(path).items()
+                if isinstance(value, dict) and ":serialized:" in value
+            ]
+            custom_objects = {**dict.fromkeys(pickled), **custom_objects}
+        try:
+            return self.sb3.sb3_class.load(path, device=device, custom_objects=custom_objects)
+        except Exception as exc:  # SB3 raises many kinds on a damaged zip
+            raise UserError(f"model '{path}': not a loadable SB3 {self.name.upper()} model ({exc})") from None
+
+
+COMMON_FLAG_FIELDS = ("eval_every", "eval_episodes")
+"""Config fields every algorithm has that ``sb3-wm train`` gives a flag."""
+
+CMAES = Algorithm(
+    name="cmaes",
+    title="CMA-ES",
+    config_class=CMAESConfig,
+    model_files={"last": "controller.npz", "best": "best_model.npz"},
+    trainer="sb3_worldmodel.agents.cmaes:train_cmaes_algorithm",
+    training_log="generations.csv",
+    flag_fields=("generations", "popsize", "trials", "batch_episodes", "workers"),
+    candidate_backend=True,
+)
+"""CMA-ES on the linear controller, on [z, h] only."""
+
+
+def _sb3_record(entry: SB3Algorithm) -> Algorithm:
+    return Algorithm(
+        name=entry.name,
+        title=entry.title,
+        config_class=entry.config_class,
+        model_files={"last": "model.zip", "best": "best_model.zip"},
+        trainer="sb3_worldmodel.agents.sb3:train_sb3",
+        training_log="episodes.csv",
+        flag_fields=("timesteps", "n_envs"),
+        on_pixels=True,
+        sb3=entry,
+    )
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    "cmaes": CMAES,
+    **{name: _sb3_record(SB3_ALGORITHMS[name]) for name in sorted(SB3_ALGORITHMS)},
 }
-MODEL_FILES: dict[str, dict[str, str]] = {
-    "cmaes": {"last": "controller.npz", "best": "best_model.npz"},
-    **{name: {"last": "model.zip", "best": "best_model.zip"} for name in SB3_ALGORITHMS},
-}
-"""The model files of an agent folder: "last" (the end of training) and "best" (the model-selection winner)."""
+"""Every algorithm by name: CMA-ES, then the SB3 ones alphabetically (the paper's order: CMA-ES, DDPG, PPO)."""
+ALGOS: tuple[str, ...] = tuple(ALGORITHMS)
+"""Every algorithm name, in :data:`ALGORITHMS`' order."""
+
+
+def algorithm(name: str) -> Algorithm:
+    """:raises UserError: ``name`` is not a known algorithm"""
+    check_algo(name)
+    return ALGORITHMS[name]
 
 
 def check_algo(algo: str) -> None:
     """:raises UserError: ``algo`` is not a known algorithm"""
-    if algo not in CONFIG_CLASSES:
+    if algo not in ALGORITHMS:
         raise UserError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
 
 
@@ -92,7 +207,7 @@ def load_config(
     :raises UserError: unknown algorithm, unreadable file, unknown field or a value of the wrong type or range
     """
     check_algo(algo)
-    cls = CONFIG_CLASSES[algo]
+    cls = ALGORITHMS[algo].config_class
     where = where or f"{algo} config"
     if isinstance(config, AgentConfig) and not isinstance(config, cls):
         raise UserError(f"{where}: got a {type(config).__name__}, expected a {cls.__name__}")
@@ -122,7 +237,9 @@ def _settings_over_bases(algo: str, path: str | os.PathLike, where: str, bases: 
     """:func:`config_file_settings` of the file ``path``, with ``bases`` the real paths of the configs above it."""
     # a base's settings must all be ``algo``'s: its algorithm's config class is algo's or a parent of it
     accepted = (
-        [name for name, cls in CONFIG_CLASSES.items() if issubclass(CONFIG_CLASSES[algo], cls)] if bases else [algo]
+        [name for name, entry in ALGORITHMS.items() if issubclass(ALGORITHMS[algo].config_class, entry.config_class)]
+        if bases
+        else [algo]
     )
     settings = _without_algo(algo, read_yaml(path), where, accepted)
     if "base" not in settings:
@@ -213,23 +330,11 @@ def _constant_zero(_progress_remaining: float) -> float:
 
 def load_policy(algo: str, path: Path, device: str = "cpu", custom_objects: dict | None = None) -> Any:
     """
-    The SB3 model or linear controller in one model file.
+    The SB3 model or linear controller in one model file (:meth:`Algorithm.load`).
 
     :param custom_objects: SB3's: entries of the file to replace rather than unpickle (:func:`acting_objects`)
     """
-    check_algo(algo)
-    if algo == "cmaes":
-        return LinearController.load(path)
-    if custom_objects is not None:
-        # whatever else the file pickled, acting does not read: None rather than unpickled
-        pickled = [
-            key for key, value in saved_model_data(path).items() if isinstance(value, dict) and ":serialized:" in value
-        ]
-        custom_objects = {**dict.fromkeys(pickled), **custom_objects}
-    try:
-        return SB3_ALGORITHMS[algo].sb3_class.load(path, device=device, custom_objects=custom_objects)
-    except Exception as exc:  # SB3 raises many kinds on a damaged zip
-        raise UserError(f"model '{path}': not a loadable SB3 {algo.upper()} model ({exc})") from None
+    return algorithm(algo).load(path, device, custom_objects)
 
 
 def drop_optimizer_state(path: str | os.PathLike) -> int:

@@ -38,7 +38,7 @@ from sb3_worldmodel.agents.folder import (
 )
 from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.pixels import wrap_pixels
-from sb3_worldmodel.agents.registry import MODEL_FILES
+from sb3_worldmodel.agents.registry import ALGORITHMS, Algorithm
 from sb3_worldmodel.dream import DreamConfig, WorldModelDreamVecEnv
 from sb3_worldmodel.envs.actions import map_vec_actions
 from sb3_worldmodel.envs.factory import make_raw_env
@@ -157,7 +157,7 @@ def _restore_vec_normalize(stats: Path, env):
 def save_checkpoint(model, agent_dir: Path, config: SB3AgentConfig, algo: str) -> None:
     """The checkpoint a rerun resumes from: the model and, where used, replay buffer and reward statistics."""
     # Atomic, so that a run killed while saving resumes from the previous checkpoint, never from half a file.
-    atomic_write(agent_dir / MODEL_FILES[algo]["last"], model.save)
+    atomic_write(agent_dir / ALGORITHMS[algo].model_files["last"], model.save)
     if getattr(config, "save_replay_buffer", False):
         atomic_write(agent_dir / REPLAY_BUFFER_FILE, model.save_replay_buffer)
     normalizer = model.get_vec_normalize_env()
@@ -176,15 +176,20 @@ def build_model(algo: str, config: SB3AgentConfig, env, pixels: bool, seed: int,
 
 
 def train_sb3(
-    algo: str,
+    algorithm: Algorithm,
     out_dir: Path,
     world_model: str | os.PathLike | None,
     config: SB3AgentConfig,
+    *,
     seed: int,
     device: str | torch.device,
     progress_bar: bool,
+    backend: Any = None,
     dream: DreamConfig | None = None,
 ) -> Path:
+    """:meth:`Algorithm.train <sb3_worldmodel.agents.registry.Algorithm.train>` of an SB3 algorithm. ``backend`` is
+    not used: the SB3 algorithms step their own vector envs."""
+    algo = algorithm.name
     pixels = world_model is None
     if dream is not None and config.action_repeat > 1:
         raise UserError(f"action_repeat {config.action_repeat}: not with --dream, whose steps are one frame each")
@@ -196,7 +201,7 @@ def train_sb3(
             f"--out '{out_dir}': the run there has dream settings {previous.get('dream')}, not {dream_settings}; "
             "rerun with the same ones to resume it, or choose another --out"
         )
-    model_path = out_dir / MODEL_FILES[algo]["last"]
+    model_path = out_dir / ALGORITHMS[algo].model_files["last"]
     progress = (previous or {}).get("progress", {})
     done_steps = int(progress.get("timesteps", 0)) if previous and model_path.is_file() else 0
     if done_steps:
@@ -420,7 +425,7 @@ class ModelSelectionCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if (
             self.num_timesteps != self._last_eval
-            or not (self.agent_dir / MODEL_FILES[self.info["algo"]]["best"]).is_file()
+            or not (self.agent_dir / ALGORITHMS[self.info["algo"]].model_files["best"]).is_file()
         ):
             self._select()
         if self._file is not None:
@@ -430,7 +435,7 @@ class ModelSelectionCallback(BaseCallback):
             self._final_selection()
 
     def _select(self) -> None:
-        files = MODEL_FILES[self.info["algo"]]
+        files = ALGORITHMS[self.info["algo"]].model_files
         last = self.agent_dir / files["last"]
         save_checkpoint(self.model, self.agent_dir, self.config, self.info["algo"])
         steps = self.config.max_episode_steps
@@ -510,7 +515,7 @@ class ModelSelectionCallback(BaseCallback):
             return
         winner = max(rows, key=lambda row: row[3])  # the first of equals: the better check
         model_name, stats_name = candidate_files(winner[0])
-        files = MODEL_FILES[self.info["algo"]]
+        files = ALGORITHMS[self.info["algo"]].model_files
         atomic_write(self.agent_dir / files["best"], lambda tmp: shutil.copyfile(self.agent_dir / model_name, tmp))
         if config.normalize_obs:
             stats = self.agent_dir / stats_name

@@ -8,7 +8,7 @@ from typing import Any
 
 from sb3_worldmodel.agents.configs import AgentConfig
 from sb3_worldmodel.agents.folder import agent_file_mtime, mark_failed
-from sb3_worldmodel.agents.registry import check_algo, load_config
+from sb3_worldmodel.agents.registry import algorithm, load_config
 from sb3_worldmodel.dream_config import DreamConfig
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import check_output_dir, not_a_file, resolve_path
@@ -39,24 +39,23 @@ def train_agent(
     :param seed: run seed (model initialisation, training episodes)
     :param device: torch device of the networks and world model ("auto": CUDA when available)
     :param progress_bar: show a progress display
-    :param backend: cmaes: where candidates are scored (None: local worker processes; see docs/scaling.md)
+    :param backend: where an algorithm with candidates (CMA-ES) scores them (None: local worker processes; see
+        docs/scaling.md)
     :param dream: train inside the world model's dream (model selection stays in the real env)
     :param overrides: config fields that win over ``config`` (None values ignored)
     :return: the agent folder
     """
-    # the trainers (torch, SB3) here, not above: sb3-wm train --help reads this signature's defaults without them
-    from sb3_worldmodel.agents.cmaes import train_cmaes
-    from sb3_worldmodel.agents.sb3 import train_sb3
+    # torch here, not above: sb3-wm train --help reads this signature's defaults without it
     from sb3_worldmodel.models.device import resolve_device
     from sb3_worldmodel.wrappers import load_world_model
 
-    check_algo(algo)
+    record = algorithm(algo)
     if (world_model is None) == (not pixels):
         raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
     if dream is not None and pixels:
         raise UserError("--dream needs --wm: a dream is the world model's, not pixels")
-    if algo == "cmaes" and pixels:
-        raise UserError("cmaes needs --wm: CMA-ES on pixels is not supported (the linear controller reads [z, h])")
+    if pixels and not record.on_pixels:
+        raise UserError(f"{algo} needs --wm: {record.title} trains on world-model observations [z, h] only")
     if world_model is not None:
         world_model = resolve_path(world_model)
     if world_model is not None and (reason := not_a_file(world_model)):
@@ -65,18 +64,23 @@ def train_agent(
         raise UserError(f"seed must be >= 0, got {seed}")
     check_output_dir(out_dir, f"--out '{out_dir}'")
     cfg = load_config(algo, config, **overrides)
-    if backend is not None and backend.name != "process" and algo != "cmaes":
-        raise UserError(f"--backend {backend.name} is for cmaes, not {algo}")
+    if backend is not None and backend.name != "process" and not record.candidate_backend:
+        raise UserError(f"--backend {backend.name} is for algorithms that score candidates on workers, not {algo}")
     torch_device = resolve_device(device)
     if world_model is not None:
         load_world_model(world_model)  # a bad file fails now, before the agent folder is written
     before = agent_file_mtime(Path(out_dir))
     try:
-        if algo == "cmaes":
-            return train_cmaes(
-                out_dir, world_model, cfg, seed=seed, progress_bar=progress_bar, backend=backend, dream=dream
-            )
-        return train_sb3(algo, Path(out_dir), world_model, cfg, seed, torch_device, progress_bar, dream)
+        return record.train(
+            Path(out_dir),
+            world_model,
+            cfg,
+            seed=seed,
+            device=torch_device,
+            progress_bar=progress_bar,
+            backend=backend,
+            dream=dream,
+        )
     except BaseException as exc:
         mark_failed(Path(out_dir), exc, before)
         raise

@@ -10,14 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from sb3_worldmodel.agents.registry import SB3_ALGORITHMS, TITLES
+from sb3_worldmodel.agents.registry import ALGORITHMS
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.files import atomic_write
 
-ALGOS = ("cmaes", *sorted(SB3_ALGORITHMS))
+ALGOS = tuple(ALGORITHMS)
 """Rows of Table I: CMA-ES, then the SB3 algorithms alphabetically (the paper's order: CMA-ES, DDPG, PPO)."""
 COLUMNS = ("baseline", "wm1", "wm2")
-ALGO_NAMES = TITLES
+ALGO_NAMES = {name: record.title for name, record in ALGORITHMS.items()}
 COLUMN_NAMES = {"baseline": "baseline", "wm1": "WM1", "wm2": "WM2"}
 # Table I of "World Models for Deep Reinforcement Learning" (CarRacing-v0, 100 trials).
 PAPER_TABLE = {
@@ -31,7 +31,7 @@ HA_SCHMIDHUBER = "906 ± 21"
 def agent_folder(algo: str, column: str) -> str:
     """Name of the agent folder (under RUN_DIR/agents) behind one cell of Table I."""
     if column == "baseline":
-        return f"{algo}-untrained" if algo == "cmaes" else f"{algo}-pixels"
+        return f"{algo}-{ALGORITHMS[algo].baseline_column}"
     return f"{algo}-{column}"
 
 
@@ -109,7 +109,7 @@ def _figure_training(run_dir: Path, path: Path, window: int = 100) -> bool:
     import matplotlib.pyplot as plt
 
     panels = []
-    for algo in sorted(SB3_ALGORITHMS):
+    for algo in (name for name in ALGOS if ALGORITHMS[name].training_log == "episodes.csv"):
         curves = []
         for column in COLUMNS:
             csv_path = run_dir / "agents" / agent_folder(algo, column) / "episodes.csv"

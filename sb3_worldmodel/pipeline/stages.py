@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sb3_worldmodel.agents.folder import AGENT_FILE, load_agent
+from sb3_worldmodel.agents.registry import ALGORITHMS
 from sb3_worldmodel.agents.train import train_agent
 from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
 from sb3_worldmodel.errors import UserError
@@ -229,7 +230,8 @@ class Pipeline:
         agent_dir = self.run_dir / "agents" / agent_folder(algo, column)
         overrides = self.config.agent_settings(algo, column)
         overrides.setdefault("fast_env", self.config.fast_env)
-        if algo == "cmaes":
+        candidates = ALGORITHMS[algo].candidate_backend
+        if candidates:
             overrides.setdefault("workers", self.config.workers)
 
         def run_train() -> tuple[int | None, str]:
@@ -242,7 +244,7 @@ class Pipeline:
                 seed=self.config.seed,
                 device=self.config.device,
                 progress_bar=self.progress,
-                backend=self.config.backend_config() if algo == "cmaes" else None,
+                backend=self.config.backend_config() if candidates else None,
             )
             info = json.loads((agent_dir / AGENT_FILE).read_text())
             return info.get("env_frames"), f"agent folder {agent_dir}"
