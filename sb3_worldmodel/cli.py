@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import inspect
 import os
+import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -594,6 +595,8 @@ def _collect(args: argparse.Namespace) -> None:
     from sb3_worldmodel.data.collect import CollectConfig, collect_rollouts
     from sb3_worldmodel.data.rollouts import RolloutWorkerError
 
+    if args.policy == "brownian" and args.deterministic is not None:  # both set deterministic: name the flags
+        raise UserError("--stochastic/--deterministic: tell an agent --policy how to act; brownian has one way")
     config = CollectConfig(
         out=args.out,
         rollouts=args.rollouts,
@@ -1074,6 +1077,22 @@ def _command_in(argv: Sequence[str]) -> str:
     return next((word for word in argv if not word.startswith("-")), "")
 
 
+_PARAMETER_FLAGS: dict[str, dict[str, str]] = {
+    "train": {"out_dir": "--out"},
+    "evaluate": {"video_dir": "--video"},
+}
+"""Per command, the library parameters its flags set under other names (``--out`` sets train_agent's ``out_dir``):
+the library's errors name the parameter, the command line says the flag. A parameter named like its flag
+(``max_steps``, ``--max-steps``) is left as it is."""
+
+
+def _in_flags(message: str, command: str) -> str:
+    """A library error's message as ``command`` says it: each parameter of :data:`_PARAMETER_FLAGS` as its flag."""
+    for parameter, flag in _PARAMETER_FLAGS.get(command, {}).items():
+        message = re.sub(rf"\b{parameter}\b", flag, message)
+    return message
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command_in(argv)).parse_args(argv)
@@ -1081,7 +1100,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         with sigterm_as_interrupt():
             args.handler(args)
     except UserError as exc:
-        print(f"sb3-wm {args.command}: error: {exc}", file=sys.stderr)
+        print(f"sb3-wm {args.command}: error: {_in_flags(str(exc), args.command)}", file=sys.stderr)
         sys.exit(2)
     except BrokenPipeError:  # whoever read the output has gone (`| head`): stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush

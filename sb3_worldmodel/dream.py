@@ -400,7 +400,7 @@ def head_metrics(
     world_model = load_world_model(ckpt)
     refs, preprocessing = open_rollout_dirs(list(rollouts))
     if preprocessing != world_model.config.preprocessing:
-        raise UserError(f"--heads: preprocessing {preprocessing} differs from the world model's")
+        raise UserError(f"rollouts: preprocessing {preprocessing} differs from the world model's")
     predicted, real, done_prob, done = [], [], [], []
     for ref in refs:
         rollout = Rollout.load(ref.path)
@@ -436,7 +436,7 @@ def head_metrics(
 
 def write_dream_video(
     ckpt: str | os.PathLike | WorldModel,
-    path: str | os.PathLike,
+    video: str | os.PathLike,
     steps: int = VIDEO_STEPS,
     temperature: float = VIDEO_TEMPERATURE,
     starts: Starts = None,
@@ -448,14 +448,15 @@ def write_dream_video(
     """
     Dream one episode (at most ``steps`` steps) and write the VAE decoder's frames as an mp4 video (OpenCV).
 
+    :param video: the .mp4 file to write
     :param policy: anything with SB3's ``predict``; None: a fixed gentle-gas action (0, 0.3, 0)
     :return: steps dreamt, dream return, whether the done head ended it, and the real frames used
     """
     import cv2
 
-    path = Path(path)
+    path = Path(video)
     if path.suffix.lower() != ".mp4":
-        raise UserError(f"--video '{path}': give an .mp4 file")
+        raise UserError(f"video '{path}': give an .mp4 file")
     env = WorldModelDreamEnv(ckpt, temperature, starts, max_episode_steps=steps, render_mode="rgb_array")
     observation, _ = env.reset(seed=seed)
     frames = [env.render()]
@@ -478,7 +479,7 @@ def write_dream_video(
     try:
         writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
         if not writer.isOpened():
-            raise UserError(f"--video '{path}': OpenCV cannot write mp4 files there")
+            raise UserError(f"video '{path}': OpenCV cannot write mp4 files there")
         for f in frames:
             writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
         writer.release()

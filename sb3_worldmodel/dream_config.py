@@ -32,7 +32,7 @@ class DreamConfig:
 
     def __post_init__(self) -> None:
         if not (self.temperature > 0 and math.isfinite(self.temperature)):
-            raise UserError(f"--temperature must be a positive number, got {self.temperature}")
+            raise UserError(f"temperature must be a positive number, got {self.temperature}")
         if not 0 < self.done_threshold < 1:
             raise UserError(f"dream done_threshold must be in (0, 1), got {self.done_threshold}")
         if self.max_episode_steps < 1:

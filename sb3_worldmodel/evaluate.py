@@ -238,9 +238,9 @@ def evaluate_folder(
     agent_dir = resolve_path(agent_dir)
     read_agent_info(agent_dir)  # the agent folder first: its errors name it
     out_path = Path(out) if out is not None else Path(agent_dir) / "eval.json"
-    check_output_file(out_path, f"--out '{out_path}'")
+    check_output_file(out_path, f"out '{out_path}'")
     if video_dir is not None and video_episodes:
-        check_output_dir(video_dir, f"--video '{video_dir}'")
+        check_output_dir(video_dir, f"video_dir '{video_dir}'")
     agent = load_agent(agent_dir, which)
     deterministic = agent.acts_deterministically(deterministic)
     identity = {

@@ -131,7 +131,7 @@ def check_output_file(path: str | os.PathLike, label: str) -> Path:
     Check, before any work starts, that a file can be written at ``path`` (it is not a folder, no parent is
     a file, the nearest existing folder is writable).
 
-    :param label: how the message names it, e.g. ``"--out 'vae.pt'"``
+    :param label: how the message names it, e.g. ``"out 'vae.pt'"``
     :raises UserError: one line naming the path and the problem
     """
     path = Path(path)

@@ -281,7 +281,7 @@ class VideoFile:
             height, width = frame.shape[:2]
             self.writer = cv2.VideoWriter(str(self.partial), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height))
             if not self.writer.isOpened():
-                raise UserError(f"--video '{self.path}': OpenCV cannot write an mp4 file there")
+                raise UserError(f"video '{self.path}': OpenCV cannot write an mp4 file there")
         self.writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
 
     def close(self) -> None:
@@ -335,7 +335,7 @@ def play(
     if not isinstance(agent, Agent):
         agent = load_agent(agent, which)
     if seed < 0:
-        raise UserError(f"--seed must be >= 0, got {seed}")
+        raise UserError(f"seed must be >= 0, got {seed}")
     trace_path = None if trace is None else _check_trace_path(trace)
     rows: list[TraceRow] | None = None if trace is None else []
     if video is None:
@@ -354,8 +354,8 @@ def play(
 def _check_trace_path(trace: str | os.PathLike) -> Path:
     path = Path(trace)
     if path.suffix.lower() != ".csv":
-        raise UserError(f"--trace '{path}': give a .csv file name")
-    return check_output_file(path, f"--trace '{path}'")
+        raise UserError(f"trace '{path}': give a .csv file name")
+    return check_output_file(path, f"trace '{path}'")
 
 
 def _play_to_file(
@@ -368,11 +368,11 @@ def _play_to_file(
     deterministic: bool | None,
 ) -> PlayResult:
     if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise UserError(f"--video '{path}': give a .mp4 or .gif file name")
+        raise UserError(f"video '{path}': give a .mp4 or .gif file name")
     if path.is_dir():
-        raise UserError(f"--video '{path}': is a folder; give a file name ending in .mp4 or .gif")
+        raise UserError(f"video '{path}': is a folder; give a file name ending in .mp4 or .gif")
     if any(parent.exists() and not parent.is_dir() for parent in path.parents):
-        raise UserError(f"--video '{path}': a folder on its path is a file")
+        raise UserError(f"video '{path}': a folder on its path is a file")
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = VideoFile(path, fps)
     try:
@@ -388,7 +388,7 @@ def _play_in_window(
     agent: Agent, seed: int, max_episode_steps: int | None, fps: int, deterministic: bool | None
 ) -> PlayResult:
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise UserError("play: no display to open a window on; write a video instead with --video FILE.mp4")
+        raise UserError("play: no display to open a window on; give video (a .mp4 or .gif file) to write instead")
     import pygame
 
     pygame.init()

@@ -86,7 +86,7 @@ class StudyConfig:
 
     def __post_init__(self) -> None:
         if (self.world_model is None) == (not self.pixels):
-            raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
+            raise UserError("world_model or pixels: give one, not both or neither")
         if self.runs < 1:
             raise UserError(f"runs must be >= 1, got {self.runs}")
         if self.first_seed < 0:
@@ -122,7 +122,7 @@ def recipe_algo(recipe: str) -> str:
     settings = read_yaml(packaged_config(recipe))
     algo = settings.get("algo")
     if algo is None:
-        raise UserError(f"recipe '{recipe}': no algo key; pass --algo ({', '.join(ALGOS)})")
+        raise UserError(f"recipe '{recipe}': no algo key; pass algo ({', '.join(ALGOS)})")
     return str(algo)
 
 
@@ -274,10 +274,10 @@ def run_study(config: StudyConfig, command: str | None = None) -> tuple[dict[str
     :param command: the command line to record (None: this process's)
     :return: the result (as written) and the path of ``study.json``
     """
-    out = check_output_dir(config.out, f"--out '{config.out}'")
+    out = check_output_dir(config.out, f"out '{config.out}'")
     out.mkdir(parents=True, exist_ok=True)
     if config.result is not None:
-        check_output_file(config.result, f"--result '{config.result}'")
+        check_output_file(config.result, f"result '{config.result}'")
     items: list[tuple[int, str | None]] = [(check_adoptable(path, config.algo), path) for path in config.adopt]
     taken = {seed for seed, _ in items}
     if len(taken) < len(items):

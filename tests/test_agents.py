@@ -646,9 +646,9 @@ def test_pixel_ppo_trains_and_evaluates(tmp_path):
 
 
 def test_training_input_errors(wm_path, tmp_path):
-    with pytest.raises(UserError, match="either a world model"):
+    with pytest.raises(UserError, match="^world_model or pixels: give one, not both or neither$"):
         train_agent("ppo", tmp_path / "a")
-    with pytest.raises(UserError, match="either a world model"):
+    with pytest.raises(UserError, match="^world_model or pixels: give one, not both or neither$"):
         train_agent("ppo", tmp_path / "a", wm_path, pixels=True)
     with pytest.raises(UserError, match="no such file"):
         train_agent("ppo", tmp_path / "a", tmp_path / "missing.pt")
@@ -656,7 +656,8 @@ def test_training_input_errors(wm_path, tmp_path):
         train_agent("a2c", tmp_path / "a", wm_path)
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "something").write_text("x")
-    with pytest.raises(UserError, match="not empty and holds no agent.json"):
+    not_empty = r"^out_dir '.*full': folder is not empty and holds no agent.json; choose another out_dir$"
+    with pytest.raises(UserError, match=not_empty):
         train_agent("ppo", tmp_path / "full", wm_path, config=SB3_TEST_CONFIG)
 
 
@@ -817,7 +818,7 @@ def test_an_agent_that_acts_by_sampling_is_selected_and_evaluated_by_sampling(wm
         assert float(collected[acting].rewards.sum()) == pytest.approx(episode.returns[0], abs=1e-3)
     assert not np.array_equal(collected[None].actions, collected[True].actions)
     again_by_mean = dataclasses.replace(config, out=str(tmp_path / "rollouts_None"), deterministic=True)
-    with pytest.raises(UserError, match="was collected with --deterministic False, this run asks for True"):
+    with pytest.raises(UserError, match="was collected with deterministic False, this run asks for True"):
         collect_rollouts(again_by_mean, load_policy=load_agent)
     # an agent folder from before the setting acts with its mean action
     info = json.loads((out / "agent.json").read_text())

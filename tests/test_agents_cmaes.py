@@ -190,7 +190,7 @@ def test_cmaes_refuses_two_candidates_which_pycma_cannot_run(wm_path, tmp_path):
 
 
 def test_cmaes_needs_a_world_model(tmp_path):
-    with pytest.raises(UserError, match="cmaes needs --wm"):
+    with pytest.raises(UserError, match=r"^pixels: cmaes \(CMA-ES\) trains on world-model observations \[z, h\] only$"):
         train_agent("cmaes", tmp_path / "run", pixels=True)
 
 

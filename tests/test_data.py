@@ -108,7 +108,7 @@ def test_resume_with_other_settings_is_refused(rollout_dir, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["collect", "--out", str(rollout_dir), "--rollouts", "3", "--max-steps", "60"])
     assert exit_info.value.code == 2
-    assert "--max-steps" in capsys.readouterr().err
+    assert f"was collected with max_steps {STEPS}, this run asks for 60" in capsys.readouterr().err
 
 
 def test_brownian_policy_walks_inside_the_box():
@@ -245,10 +245,10 @@ def test_sequences_never_cross_rollout_boundaries(tmp_path):
 
 def test_bad_collect_input_is_one_line(tmp_path, capsys):
     for argv, needle in [
-        (["--policy", str(tmp_path / "nope")], "--policy"),
+        (["--policy", str(tmp_path / "nope")], f"policy '{tmp_path / 'nope'}': neither 'brownian' nor an agent folder"),
         (["--noise", "-1"], "--noise"),
         (["--rollouts", "0"], "--rollouts"),
-        (["--stochastic"], "--stochastic"),
+        (["--stochastic"], "--stochastic/--deterministic: tell an agent --policy how to act"),
     ]:
         args = ["collect", "--out", str(tmp_path / "out"), "--rollouts", "1"] + argv
         with pytest.raises(SystemExit) as exit_info:

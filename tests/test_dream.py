@@ -156,7 +156,7 @@ def test_dream_video_is_an_mp4_of_decoded_frames(starts, tmp_path):
     capture = cv2.VideoCapture(str(path))
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 10 and int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)) == 128
     capture.release()
-    with pytest.raises(UserError, match="mp4"):
+    with pytest.raises(UserError, match=r"^video '.*dream\.avi': give an \.mp4 file$"):
         write_dream_video(never_done(), tmp_path / "dream.avi", steps=2, starts=[starts])
 
 

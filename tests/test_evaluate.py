@@ -184,10 +184,16 @@ def test_bad_inputs(cmaes_dir, wm_path, tmp_path, capsys):
     err = _cli_error(["train", "cmaes", "--wm", wm_path, "--out", str(tmp_path / "x"), "--timesteps", "5"], capsys)
     assert err == "sb3-wm train: error: --timesteps is for crossq/ddpg/ppo/sac/tqc, not cmaes"
     err = _cli_error(["train", "cmaes", "--pixels", "--out", str(tmp_path / "x")], capsys)
-    assert err.startswith("sb3-wm train: error: cmaes needs --wm")
+    assert err == "sb3-wm train: error: pixels: cmaes (CMA-ES) trains on world-model observations [z, h] only"
+    full = tmp_path / "full"  # train_agent's out_dir: the command line names its flag
+    full.mkdir()
+    (full / "notes.txt").write_text("x")
+    err = _cli_error(["train", "ppo", "--wm", wm_path, "--out", str(full)], capsys)
+    not_empty = f"--out '{full}': folder is not empty and holds no agent.json; choose another --out"
+    assert err == f"sb3-wm train: error: {not_empty}"
     err = _cli_error(["train", "ppo", "--wm", str(tmp_path / "no.pt"), "--out", str(tmp_path / "x")], capsys)
     assert err.endswith("no.pt': no such file")
-    with pytest.raises(UserError, match="workers must be >= 0"):
+    with pytest.raises(UserError, match="^workers must be >= 0, got -1$"):
         evaluate_agent(cmaes_dir, episodes=1, workers=-1)
 
 

@@ -151,7 +151,7 @@ def test_timeouts_are_retried_then_name_the_task(wm_path):
     with RayEpisodeRunner(spec, 1, backend) as runner, pytest.raises(RayTaskFailedError) as info:
         runner.run([11], params=_params(1))
     assert str(info.value) == (
-        "candidate 0 on episode seed 11: failed 2 times on Ray workers; last: timed out after 1 s (--task-timeout)"
+        "candidate 0 on episode seed 11: failed 2 times on Ray workers; last: timed out after 1 s (task_timeout)"
     )
 
 
@@ -167,7 +167,7 @@ def test_worker_errors_are_not_retried_and_keep_their_type(tmp_path):
 def test_unreachable_cluster_fails_fast(monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     start = time.monotonic()
-    with pytest.raises(UserError, match=r"^--ray-address 127\.0\.0\.1:1: no Ray cluster answers at [\d.]+:1 "):
+    with pytest.raises(UserError, match=r"^ray_address 127\.0\.0\.1:1: no Ray cluster answers at [\d.]+:1 "):
         check_address("127.0.0.1:1")
     assert time.monotonic() - start < 10
     check_address(None)  # a local instance: nothing to check
@@ -207,9 +207,9 @@ def test_cli_flags(wm_path, tmp_path, capsys):
     for args, message in (
         (
             [*base, "--ray-address", "auto"],
-            "sb3-wm evaluate: error: --ray-address is for --backend ray, not --backend process",
+            "sb3-wm evaluate: error: ray_address is for backend ray, not process",
         ),
-        ([*base, "--backend", "ray", "--workers", "0"], "with --backend ray give --workers >= 1"),
+        ([*base, "--backend", "ray", "--workers", "0"], "with backend ray give workers >= 1 or None"),
         (["train", "ppo", "--wm", wm_path, "--out", str(tmp_path / "x"), "--backend", "ray"], "--backend is for cmaes"),
     ):
         with pytest.raises(SystemExit) as exit_info:
@@ -241,7 +241,7 @@ def test_core_never_imports_ray_and_asks_to_install_it(wm_path, tmp_path):
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().splitlines()[-1] == (
-        'sb3-wm collect: error: --backend ray needs Ray, which is not installed: pip install -e ".[ray]"'
+        'sb3-wm collect: error: backend ray needs Ray, which is not installed: pip install -e ".[ray]"'
     )
 
 

@@ -163,7 +163,7 @@ def test_bad_pipeline_settings_are_named(tmp_path):
     bad.write_text("rollouts_typo: 3\n")
     with pytest.raises(UserError, match="rollouts_typo"):
         load_pipeline_config("smoke", bad)
-    with pytest.raises(UserError, match="unknown preset"):
+    with pytest.raises(UserError, match="^preset: unknown preset 'huge'; choose one of"):
         load_pipeline_config("huge")
     bad.write_text("vae: {epochz: 3}\n")
     with pytest.raises(UserError, match="vae: unknown or pipeline-set setting.*epochz"):
@@ -220,7 +220,7 @@ def test_the_device_setting_reaches_vae_training(tmp_path):
     from sb3_worldmodel.pipeline import Pipeline
 
     config = dataclasses.replace(load_pipeline_config("smoke", experiments=[2]), device="cuda", workers=1)
-    with pytest.raises(UserError, match="--device cuda: CUDA is not available"):
+    with pytest.raises(UserError, match="^device cuda: CUDA is not available"):
         Pipeline(config, tmp_path / "run", progress=False).run()
     assert (tmp_path / "run" / "stages" / "collect-wm1.json").is_file()  # it failed in train-vae, the next stage
     assert not (tmp_path / "run" / "stages" / "train-vae-wm1.json").exists()

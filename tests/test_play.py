@@ -114,8 +114,8 @@ def test_longest_standstill_is_the_longest_slow_run():
 
 
 def test_bad_trace_path_is_a_one_line_error(controller_dir, tmp_path):
-    with pytest.raises(UserError, match=r"--trace .*give a \.csv file name"):
+    with pytest.raises(UserError, match=r"^trace '.*trace\.txt': give a \.csv file name$"):
         play(controller_dir, trace=tmp_path / "trace.txt", max_episode_steps=STEPS)
     (tmp_path / "afile").touch()
-    with pytest.raises(UserError, match="--trace"):
+    with pytest.raises(UserError, match=r"^trace '.*trace\.csv': '.*afile' is a file, not a folder$"):
         play(controller_dir, trace=tmp_path / "afile" / "trace.csv", max_episode_steps=STEPS)

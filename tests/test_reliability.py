@@ -142,12 +142,12 @@ CASES = [
     (
         "train-mdrnn out is a folder",
         ["train-mdrnn", "--data", "{data}", "--vae", "{vae}", "--out", "{dir}", *MDRNN_FLAGS],
-        "--out '{dir}': is a folder, expected a file path",
+        "sb3-wm train-mdrnn: error: out '{dir}': is a folder, expected a file path",
     ),
     (
         "train-mdrnn cache-dir is a file",
         ["train-mdrnn", "--data", "{data}", "--vae", "{vae}", "--out", "{root}/w.pt", "--cache-dir", "{file}"],
-        "--cache-dir '{file}': exists and is not a folder",
+        "cache_dir '{file}': exists and is not a folder",
     ),
     ("collect out is a file", ["collect", "--out", "{file}", "--rollouts", "1"], "exists and is not a folder"),
     ("collect out under a file", ["collect", "--out", "{file}/d", "--rollouts", "1"], "'{file}' is a file, not"),

@@ -189,12 +189,18 @@ def test_nan_loss_stops_mdrnn_training(data_dir, vae_path, tmp_path, monkeypatch
         (["train-vae", "--data", "{missing}", "--out", "{tmp}/v.pt"], "no such folder"),
         (["train-vae", "--data", "{tmp}", "--out", "{tmp}/v.pt"], "not a rollout folder"),
         (["train-vae", "--data", "{empty}", "--out", "{tmp}/v.pt"], "holds no readable rollouts"),
-        (["train-vae", "--data", "{data}", "--out", "{tmp}/v.pt", "--device", "tpu9"], "--device"),
+        (
+            ["train-vae", "--data", "{data}", "--out", "{tmp}/v.pt", "--device", "tpu9"],
+            "device: 'tpu9' is not a torch device",
+        ),
         (["train-vae", "--data", "{data}", "--out", "{tmp}/v.pt", "--lr", "-1"], "--lr"),
         (["train-vae", "--data", "{data}", "--out", "{tmp}/v.pt", "--val-fraction", "1.5"], "--val-fraction"),
         (["train-mdrnn", "--data", "{data}", "--vae", "{tmp}/bad.pt", "--out", "{tmp}/w.pt"], "bad.pt"),
         (["train-mdrnn", "--data", "{data}", "--vae", "{tmp}/none.pt", "--out", "{tmp}/w.pt"], "no such file"),
-        (["train-mdrnn", "--data", "{data}", "--vae", "{vae}", "--out", "{tmp}/w.pt", "--seq-len", "99"], "--seq-len"),
+        (
+            ["train-mdrnn", "--data", "{data}", "--vae", "{vae}", "--out", "{tmp}/w.pt", "--seq-len", "99"],
+            "seq_len 99: no training rollout has that many steps",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2(argv, needle, data_dir, vae_path, tmp_path, capsys):

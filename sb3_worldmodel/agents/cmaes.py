@@ -76,12 +76,12 @@ class SeededNormal:
 def _resolve_workers(config: CMAESConfig, backend: BackendConfig | None = None) -> int | None:
     if backend is not None and backend.name != "process":
         if config.workers is not None and config.workers < 1:
-            raise UserError(f"--workers must be >= 1 with --backend {backend.name}, got {config.workers}")
+            raise UserError(f"workers must be >= 1 with backend {backend.name}, got {config.workers}")
         return config.workers  # None: one Ray actor per cluster CPU, resolved once connected
     if config.workers is None:
         return max(1, min(available_cpus(), _batches(config.popsize * config.trials, config)))
     if config.workers < 0:
-        raise UserError(f"--workers must be >= 0, got {config.workers}")
+        raise UserError(f"workers must be >= 0, got {config.workers}")
     return config.workers
 
 
@@ -378,7 +378,7 @@ def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig |
     for key, value in fixed:
         if state.get(key) != value:
             raise UserError(
-                f"--out '{path.parent}': the run there has {key} {state[key]}, not {value}; "
-                f"rerun with the same {key} to resume it, or choose another --out"
+                f"out_dir '{path.parent}': the run there has {key} {state[key]}, not {value}; "
+                f"rerun with the same {key} to resume it, or choose another out_dir"
             )
     return state

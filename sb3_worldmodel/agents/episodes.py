@@ -347,9 +347,9 @@ def check_workers(workers: int | None, backend: BackendConfig | None) -> None:
     :raises UserError: a worker count the backend cannot run (negative; 0, which means in-process, on Ray)
     """
     if workers is not None and workers < 0:
-        raise UserError(f"--workers must be >= 0, got {workers}")
+        raise UserError(f"workers must be >= 0, got {workers}")
     if backend is not None and backend.name != "process" and workers == 0:
-        raise UserError(f"--workers {workers} runs in-process; with --backend ray give --workers >= 1 or leave it out")
+        raise UserError(f"workers {workers} runs in-process; with backend {backend.name} give workers >= 1 or None")
 
 
 def make_runner(
@@ -383,9 +383,9 @@ def make_runner(
 def evaluation_seeds(episodes: int, seed: int = EVAL_SEED) -> list[int]:
     """The fixed, distinct seeds seed .. seed + episodes - 1."""
     if episodes <= 0:
-        raise UserError(f"--episodes must be a positive number of episodes, got {episodes}")
+        raise UserError(f"episodes must be a positive number of episodes, got {episodes}")
     if seed < 0:
-        raise UserError(f"--seed must be >= 0, got {seed}")
+        raise UserError(f"seed must be >= 0, got {seed}")
     return list(range(seed, seed + episodes))
 
 

@@ -370,7 +370,9 @@ def check_resume(out_dir: Path, algo: str, world_model: str | os.PathLike | None
     """
     if not (out_dir / AGENT_FILE).is_file():
         if out_dir.is_dir() and any(out_dir.iterdir()):
-            raise UserError(f"--out '{out_dir}': folder is not empty and holds no {AGENT_FILE}; choose another --out")
+            raise UserError(
+                f"out_dir '{out_dir}': folder is not empty and holds no {AGENT_FILE}; choose another out_dir"
+            )
         return None
     info = read_agent_info(out_dir)
     if info.get("status") != "done" and not _saved_anything(out_dir, info["algo"]):
@@ -378,13 +380,13 @@ def check_resume(out_dir: Path, algo: str, world_model: str | os.PathLike | None
     obs = OBS_PIXELS if world_model is None else OBS_WORLD_MODEL
     if info["algo"] != algo or info["obs"] != obs:
         raise UserError(
-            f"--out '{out_dir}': holds a {info['algo']} agent on {info['obs']}, not {algo} on {obs}; "
-            "choose another --out"
+            f"out_dir '{out_dir}': holds a {info['algo']} agent on {info['obs']}, not {algo} on {obs}; "
+            "choose another out_dir"
         )
     if world_model is not None and info["world_model"]["sha256"] != file_sha256(world_model):
         raise UserError(
-            f"--out '{out_dir}': was trained with another world model ({info['world_model']['path']}); "
-            "choose another --out"
+            f"out_dir '{out_dir}': was trained with another world model ({info['world_model']['path']}); "
+            "choose another out_dir"
         )
     return info
 

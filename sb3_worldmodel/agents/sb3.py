@@ -192,14 +192,14 @@ def train_sb3(
     algo = algorithm.name
     pixels = world_model is None
     if dream is not None and config.action_repeat > 1:
-        raise UserError(f"action_repeat {config.action_repeat}: not with --dream, whose steps are one frame each")
+        raise UserError(f"action_repeat {config.action_repeat}: not with dream, whose steps are one frame each")
     torch_device = resolve_device(device)
     previous = check_resume(out_dir, algo, world_model)
     dream_settings = None if dream is None else dream.to_dict()
     if previous and previous.get("dream") != dream_settings:
         raise UserError(
-            f"--out '{out_dir}': the run there has dream settings {previous.get('dream')}, not {dream_settings}; "
-            "rerun with the same ones to resume it, or choose another --out"
+            f"out_dir '{out_dir}': the run there has dream settings {previous.get('dream')}, not {dream_settings}; "
+            "rerun with the same ones to resume it, or choose another out_dir"
         )
     model_path = out_dir / ALGORITHMS[algo].model_files["last"]
     progress = (previous or {}).get("progress", {})
@@ -300,8 +300,8 @@ def _check_same_settings(out_dir: Path, previous: dict[str, Any], config: SB3Age
     if changed:
         key, old, new = changed[0]
         raise UserError(
-            f"--out '{out_dir}': the run there has {key} {old}, not {new}; "
-            f"rerun with the same {key} to resume it, or choose another --out"
+            f"out_dir '{out_dir}': the run there has {key} {old}, not {new}; "
+            f"rerun with the same {key} to resume it, or choose another out_dir"
         )
 
 

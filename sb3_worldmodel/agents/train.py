@@ -51,21 +51,21 @@ def train_agent(
 
     record = algorithm(algo)
     if (world_model is None) == (not pixels):
-        raise UserError("give either a world model (--wm FILE) or --pixels, not both or neither")
+        raise UserError("world_model or pixels: give one, not both or neither")
     if dream is not None and pixels:
-        raise UserError("--dream needs --wm: a dream is the world model's, not pixels")
+        raise UserError("pixels: not with dream (a dream is the world model's)")
     if pixels and not record.on_pixels:
-        raise UserError(f"{algo} needs --wm: {record.title} trains on world-model observations [z, h] only")
+        raise UserError(f"pixels: {algo} ({record.title}) trains on world-model observations [z, h] only")
     if world_model is not None:
         world_model = resolve_path(world_model)
     if world_model is not None and (reason := not_a_file(world_model)):
         raise UserError(f"world-model checkpoint '{world_model}': {reason}")
     if seed < 0:
         raise UserError(f"seed must be >= 0, got {seed}")
-    check_output_dir(out_dir, f"--out '{out_dir}'")
+    check_output_dir(out_dir, f"out_dir '{out_dir}'")
     cfg = load_config(algo, config, **overrides)
     if backend is not None and backend.name != "process" and not record.candidate_backend:
-        raise UserError(f"--backend {backend.name} is for algorithms that score candidates on workers, not {algo}")
+        raise UserError(f"backend {backend.name} is for algorithms that score candidates on workers, not {algo}")
     torch_device = resolve_device(device)
     if world_model is not None:
         load_world_model(world_model)  # a bad file fails now, before the agent folder is written

@@ -277,7 +277,7 @@ class _Collector:
 def _load_policy(load_policy: PolicyLoader | None, agent_dir: str) -> Any:
     if load_policy is None:
         raise UserError(
-            f"--policy '{agent_dir}': collecting with an agent needs its loader (collect_rollouts(..., "
+            f"policy '{agent_dir}': collecting with an agent needs its loader (collect_rollouts(..., "
             "load_policy=sb3_worldmodel.agents.load_agent))"
         )
     return load_policy(agent_dir)
@@ -377,7 +377,7 @@ def _folder_lock(folder: Path) -> Iterator[None]:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
-            raise UserError(f"--out '{folder}': another sb3-wm collect is writing into this folder") from exc
+            raise UserError(f"out '{folder}': another sb3-wm collect is writing into this folder") from exc
         yield
 
 
@@ -401,22 +401,16 @@ def _check_resumable(folder: Path, meta: dict[str, Any]) -> None:
     old = read_meta(folder)
     # folders from before the setting: their agents acted with the mean action
     old.setdefault("deterministic", None if old.get("policy") == "brownian" else True)
-    flags = (
-        ("policy", "--policy"),
-        ("noise", "--noise"),
-        ("deterministic", "--deterministic"),
-        ("max_steps", "--max-steps"),
-    )
-    for key, flag in flags:
+    for key in ("policy", "noise", "deterministic", "max_steps"):
         if old.get(key) != meta[key]:
             raise UserError(
-                f"--out '{folder}': was collected with {flag} {old.get(key)}, this run asks for {meta[key]}; "
-                "use the same settings to add rollouts, or another --out"
+                f"out '{folder}': was collected with {key} {old.get(key)}, this run asks for {meta[key]}; "
+                "use the same settings to add rollouts, or another out"
             )
     if old.get("preprocessing") != meta["preprocessing"]:
         raise UserError(
-            f"--out '{folder}': was collected with preprocessing {old.get('preprocessing')}, "
-            f"this run uses {meta['preprocessing']}; use another --out"
+            f"out '{folder}': was collected with preprocessing {old.get('preprocessing')}, "
+            f"this run uses {meta['preprocessing']}; use another out"
         )
 
 
@@ -426,24 +420,24 @@ def _is_complete(path: Path) -> bool:
 
 def _validate_collect(config: CollectConfig, load_policy: PolicyLoader | None) -> tuple[str, float, bool | None, int]:
     if config.rollouts <= 0:
-        raise UserError(f"--rollouts: must be a positive integer, got {config.rollouts}")
+        raise UserError(f"rollouts: must be a positive integer, got {config.rollouts}")
     if config.workers is not None and config.workers <= 0:
-        raise UserError(f"--workers: must be a positive integer, got {config.workers}")
+        raise UserError(f"workers: must be a positive integer, got {config.workers}")
     if config.max_steps is not None and config.max_steps <= 0:
-        raise UserError(f"--max-steps: must be a positive integer, got {config.max_steps}")
+        raise UserError(f"max_steps: must be a positive integer, got {config.max_steps}")
     if config.seed < 0:
-        raise UserError(f"--seed: must be >= 0, got {config.seed}")
+        raise UserError(f"seed: must be >= 0, got {config.seed}")
     if config.noise is not None and not (math.isfinite(config.noise) and config.noise >= 0):
-        raise UserError(f"--noise: must be a finite number >= 0, got {config.noise}")
+        raise UserError(f"noise: must be a finite number >= 0, got {config.noise}")
     if config.policy == "brownian":
         if config.deterministic is not None:
-            raise UserError("--stochastic/--deterministic: tell an agent --policy how to act; brownian has one way")
+            raise UserError("deterministic: only an agent policy can be told how to act; brownian has one way")
         policy, noise = "brownian", BROWNIAN_SIGMA if config.noise is None else config.noise
         deterministic = None
     else:
         agent_dir = resolve_path(config.policy)
         if not agent_dir.is_dir():
-            raise UserError(f"--policy '{config.policy}': neither 'brownian' nor an agent folder (or pretrained:NAME)")
+            raise UserError(f"policy '{config.policy}': neither 'brownian' nor an agent folder (or pretrained:NAME)")
         policy, noise = str(agent_dir.resolve()), 0.0 if config.noise is None else config.noise
         agent = _load_policy(load_policy, policy)  # fail here, with a clear message, rather than in every worker
         deterministic = agent.acts_deterministically(config.deterministic)
@@ -466,7 +460,7 @@ def collect_rollouts(config: CollectConfig, load_policy: PolicyLoader | None = N
     on_ray = config.backend is not None and config.backend.name == "ray"
     if on_ray:
         import sb3_worldmodel.parallel.ray  # noqa: F401  (fails now, with the install hint, if Ray is missing)
-    folder = check_output_dir(config.out, f"--out '{config.out}'")
+    folder = check_output_dir(config.out, f"out '{config.out}'")
     folder.mkdir(parents=True, exist_ok=True)
     meta = _collection_meta(config, policy, noise, deterministic)
     with _folder_lock(folder):

@@ -342,7 +342,7 @@ def open_rollout_dirs(
     if isinstance(data_dirs, (str, os.PathLike)):
         data_dirs = [data_dirs]
     if not data_dirs:
-        raise UserError("--data: no rollout folder given")
+        raise UserError("data_dirs: no rollout folder given")
     skip_log = skip_log if skip_log is not None else SkipLog()
     refs: list[RolloutRef] = []
     preprocessing: dict[str, Any] | None = None
@@ -385,11 +385,11 @@ def split_rollouts(
     :raises UserError: too few rollouts for the split
     """
     if not 0 <= val_fraction < 1:
-        raise UserError(f"--val-fraction: must be in [0, 1), got {val_fraction}")
+        raise UserError(f"val_fraction: must be in [0, 1), got {val_fraction}")
     if val_fraction == 0:
         return list(refs), []
     if len(refs) < 2:
-        raise UserError(f"--val-fraction {val_fraction}: needs at least 2 rollouts, found {len(refs)}")
+        raise UserError(f"val_fraction {val_fraction}: needs at least 2 rollouts, found {len(refs)}")
 
     def score(ref: RolloutRef) -> float:
         digest = hashlib.sha256(f"{seed}:{ref.key}".encode()).digest()

@@ -21,9 +21,9 @@ def resolve_device(device: str | torch.device) -> torch.device:
     try:
         resolved = torch.device(device)
     except (RuntimeError, TypeError) as exc:
-        raise UserError(f"--device: {device!r} is not a torch device (try auto, cpu, cuda, cuda:1)") from exc
+        raise UserError(f"device: {device!r} is not a torch device (try auto, cpu, cuda, cuda:1)") from exc
     if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device {device}: CUDA is not available on this machine (use auto or cpu)")
+        raise UserError(f"device {device}: CUDA is not available on this machine (use auto or cpu)")
     return resolved
 
 

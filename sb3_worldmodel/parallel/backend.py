@@ -49,13 +49,13 @@ class BackendConfig:
 
     def __post_init__(self) -> None:
         if self.name not in BACKENDS:
-            raise UserError(f"--backend: unknown backend {self.name!r}; choose one of {', '.join(BACKENDS)}")
+            raise UserError(f"backend: unknown backend {self.name!r}; choose one of {', '.join(BACKENDS)}")
         if self.name != "ray":
-            for flag, value in (("--ray-address", self.ray_address), ("--task-timeout", self.task_timeout)):
+            for setting, value in (("ray_address", self.ray_address), ("task_timeout", self.task_timeout)):
                 if value is not None:
-                    raise UserError(f"{flag} is for --backend ray, not --backend {self.name}")
+                    raise UserError(f"{setting} is for backend ray, not {self.name}")
         if self.task_timeout is not None and not (0 < self.task_timeout < float("inf")):
-            raise UserError(f"--task-timeout: must be a positive number of seconds, got {self.task_timeout}")
+            raise UserError(f"task_timeout: must be a positive number of seconds, got {self.task_timeout}")
         if not (0 < self.start_timeout < float("inf")):
             raise UserError(f"start_timeout must be a positive number of seconds, got {self.start_timeout}")
         if self.max_attempts < 1:

@@ -37,7 +37,7 @@ try:
     import ray
     from ray.exceptions import RayError, RayTaskError
 except ImportError:
-    raise UserError('--backend ray needs Ray, which is not installed: pip install -e ".[ray]"') from None
+    raise UserError('backend ray needs Ray, which is not installed: pip install -e ".[ray]"') from None
 
 from sb3_worldmodel.parallel.backend import BackendConfig
 
@@ -79,7 +79,7 @@ def connect(address: str | None = None) -> bool:
     try:
         ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
     except ConnectionError as exc:
-        raise UserError(f"--ray-address {address}: cannot connect to a Ray cluster ({exc})") from None
+        raise UserError(f"ray_address {address}: cannot connect to a Ray cluster ({exc})") from None
     return True
 
 
@@ -98,7 +98,7 @@ def check_address(address: str | None) -> None:
 
         target = given.removeprefix("ray://") if given.startswith("ray://") else canonicalize_bootstrap_address(given)
     except ConnectionError as exc:  # "auto" and no cluster on this node
-        raise UserError(f"--ray-address {given}: {str(exc).rstrip('.')}; start one with `ray start --head`") from None
+        raise UserError(f"ray_address {given}: {str(exc).rstrip('.')}; start one with `ray start --head`") from None
     except Exception:
         return
     if target is None:
@@ -108,7 +108,7 @@ def check_address(address: str | None) -> None:
         socket.create_connection((host, int(port)), timeout=5).close()
     except (OSError, ValueError) as exc:
         raise UserError(
-            f"--ray-address {given}: no Ray cluster answers at {target} ({exc}); start one with `ray start --head`"
+            f"ray_address {given}: no Ray cluster answers at {target} ({exc}); start one with `ray start --head`"
         ) from None
 
 
@@ -231,7 +231,7 @@ class ActorPool:
                 now = time.monotonic()
                 for slot in self.slots:
                     if slot.task is not None and now - slot.since > self.timeout:
-                        cause = f"timed out after {self.timeout:g} s (--task-timeout)"
+                        cause = f"timed out after {self.timeout:g} s (task_timeout)"
                         self._failed(slot, slot.task, cause, attempts, pending, names)
                 if not self._any_ready() and all(now - slot.since > self.start_timeout for slot in self.slots):
                     raise RayTaskFailedError(

@@ -171,7 +171,7 @@ def load_pipeline_config(
 ) -> PipelineConfig:
     """The preset's settings, overridden by ``config_file`` and then by ``experiments``."""
     if preset not in PRESETS:
-        raise UserError(f"--preset: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        raise UserError(f"preset: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     with train_file("presets", f"{preset}.yaml") as preset_file:
         data = read_yaml(preset_file)
     data["preset"] = preset

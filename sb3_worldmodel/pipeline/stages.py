@@ -121,7 +121,7 @@ class Pipeline:
     # --- bookkeeping -------------------------------------------------------------------------------------------
     def _prepare(self) -> None:
         if self.run_dir.exists() and not self.run_dir.is_dir():
-            raise UserError(f"--out '{self.run_dir}': exists and is not a folder")
+            raise UserError(f"out '{self.run_dir}': exists and is not a folder")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         config_path = self.run_dir / "config.json"
         current = self.config.to_dict()
@@ -133,8 +133,8 @@ class Pipeline:
             )
             if changed:
                 raise UserError(
-                    f"--out '{self.run_dir}': holds a run with other settings ({', '.join(changed)} differ); "
-                    "choose another --out, or delete the folder to start over"
+                    f"out '{self.run_dir}': holds a run with other settings ({', '.join(changed)} differ); "
+                    "choose another out, or delete the folder to start over"
                 )
         atomic_write(config_path, lambda tmp: Path(tmp).write_text(json.dumps(current, indent=2)))
 
@@ -387,5 +387,5 @@ def run_pipeline(
 ) -> Path:
     """``sb3-wm pipeline``: run (or resume) a preset into ``out`` (default runs/PRESET); return the report path."""
     config = load_pipeline_config(preset, config_file, experiments)
-    out = check_output_dir(out or Path("runs") / preset, f"--out '{out or Path('runs') / preset}'")
+    out = check_output_dir(out or Path("runs") / preset, f"out '{out or Path('runs') / preset}'")
     return Pipeline(config, out, progress).run()

@@ -197,7 +197,7 @@ def restore_training(
     done = int(training.get("epoch", 0))
     say(f"{what}: resuming (epoch {done})")
     if done >= epochs:
-        say(f"{what}: {done} epochs done already (--epochs {epochs}): nothing to train")
+        say(f"{what}: {done} epochs done already (epochs {epochs}): nothing to train")
     return Progress(
         done,
         float(training.get("best_loss", math.inf)),
@@ -240,7 +240,7 @@ class EpochLoop:
     """Seed of the per-epoch generators (z samples)."""
     max_grad_norm: float | None = None
     """Clip the gradient norm to this; None: no clipping."""
-    hint: str = "try a lower --lr"
+    hint: str = "try a lower lr"
     """What the NaN error suggests."""
     precision: int = 2
     """Decimals of the per-epoch line."""
@@ -346,8 +346,8 @@ class EpochLoop:
                     raise UserError(
                         no_val()
                         if no_val is not None
-                        else "--val-fraction: the validation split is empty (its rollout files were skipped); "
-                        "add rollouts or use --val-fraction 0"
+                        else "val_fraction: the validation split is empty (its rollout files were skipped); "
+                        "add rollouts or use val_fraction 0"
                     )
                 check_finite(
                     val["loss"] if has_val else 0.0, "validation", epoch, 0, None, self.files, progress.done, self.hint

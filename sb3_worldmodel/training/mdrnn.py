@@ -61,7 +61,7 @@ def cache_roots(data_dirs: list[str], cache_dir: str | None, out: str | os.PathL
     :raises UserError: ``cache_dir`` cannot be written
     """
     if cache_dir is not None:
-        check_output_dir(cache_dir, f"--cache-dir '{cache_dir}'")
+        check_output_dir(cache_dir, f"cache_dir '{cache_dir}'")
         return {Path(d): Path(cache_dir) for d in data_dirs}
     beside_out = Path(out).parent
     return {Path(d): None if is_writable_dir(d) else beside_out for d in data_dirs}
@@ -200,7 +200,7 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     :raises NonFiniteLossError: a NaN or infinite loss (the last good checkpoint stays)
     """
     device = resolve_device(config.device)
-    check_output_file(config.out, f"--out '{config.out}'")
+    check_output_file(config.out, f"out '{config.out}'")
     roots = cache_roots(list(config.data), config.cache_dir, config.out)
     skip_log = SkipLog()
     refs, preprocessing = open_rollout_dirs(config.data, skip_log)
@@ -208,7 +208,7 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     preprocessing_dict = dataclasses.asdict(preprocessing)
     if vae_content["preprocessing"] != preprocessing_dict:
         raise UserError(
-            f"--vae '{config.vae}': trained on frames preprocessed as {vae_content['preprocessing']}, "
+            f"vae '{config.vae}': trained on frames preprocessed as {vae_content['preprocessing']}, "
             f"the data folders hold {preprocessing_dict}"
         )
     vae_sha = file_sha256(config.vae)
@@ -259,7 +259,7 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
         device=device,
         seed=config.seed,
         max_grad_norm=config.max_grad_norm,
-        hint="try a lower --lr or --max-grad-norm",
+        hint="try a lower lr or max_grad_norm",
         precision=3,
         progress=config.progress,
         tensorboard=config.tensorboard,
@@ -271,8 +271,8 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
             loop.say(f"train-mdrnn: the VAE changed since {files.last} was written; training from scratch")
         elif content.get("config") != _mdrnn_config(model):
             raise UserError(
-                f"--out '{config.out}': its run ({files.last}) has sizes {content.get('config')}, these settings "
-                f"give {_mdrnn_config(model)}; choose another --out or delete {files.last}"
+                f"out '{config.out}': its run ({files.last}) has sizes {content.get('config')}, these settings "
+                f"give {_mdrnn_config(model)}; choose another out or delete {files.last}"
             )
         else:
             progress = restore_training(
@@ -300,8 +300,8 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     )
     if train_set.num_sequences() == 0:
         raise UserError(
-            f"--seq-len {config.seq_len}: no training rollout has that many steps "
-            f"(longest: {max((r.length for r in train_series), default=0)}); use a smaller --seq-len"
+            f"seq_len {config.seq_len}: no training rollout has that many steps "
+            f"(longest: {max((r.length for r in train_series), default=0)}); use a smaller seq_len"
         )
     provenance = {
         "trained": True,
@@ -319,19 +319,19 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     }
 
     def no_data() -> str:
-        return f"--data: no readable training sequences ({skip_log.summary() or 'too short'})"
+        return f"data: no readable training sequences ({skip_log.summary() or 'too short'})"
 
     def no_val() -> str:
         return (
-            f"--val-fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
-            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use --val-fraction 0"
+            f"val_fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
+            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use val_fraction 0"
         )
 
     has_val = bool(val_refs)
     if val_series and val_set.num_sequences() == 0:
         warnings.warn(
-            f"--seq-len {config.seq_len}: every validation rollout is shorter; the best epoch is chosen by training "
-            "loss (use a smaller --seq-len, or --val-fraction 0)",
+            f"seq_len {config.seq_len}: every validation rollout is shorter; the best epoch is chosen by training "
+            "loss (use a smaller seq_len, or val_fraction 0)",
             stacklevel=2,
         )
         has_val = False

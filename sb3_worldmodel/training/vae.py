@@ -84,7 +84,7 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
     :raises NonFiniteLossError: a NaN or infinite loss (the last good checkpoint stays)
     """
     device = resolve_device(config.device)
-    check_output_file(config.out, f"--out '{config.out}'")
+    check_output_file(config.out, f"out '{config.out}'")
     skip_log = SkipLog()
     refs, preprocessing = open_rollout_dirs(config.data, skip_log)
     train_refs, val_refs = split_rollouts(refs, config.val_fraction, config.seed)
@@ -130,9 +130,9 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
         _, content = load_vae(files.last, device)
         if content["config"]["z_size"] != config.z_size or content["preprocessing"] != preprocessing_dict:
             raise UserError(
-                f"--out '{config.out}': its run ({files.last}) has z_size {content['config']['z_size']} and "
+                f"out '{config.out}': its run ({files.last}) has z_size {content['config']['z_size']} and "
                 f"preprocessing {content['preprocessing']}, the data/settings give {config.z_size} and "
-                f"{preprocessing_dict}; choose another --out or delete {files.last}"
+                f"{preprocessing_dict}; choose another out or delete {files.last}"
             )
         progress = restore_training(
             content, model, optimizer, config.lr, config.epochs, f"train-vae: {files.last}", loop.say
@@ -181,12 +181,12 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
     }
 
     def no_data() -> str:
-        return f"--data: no readable training frames ({skip_log.summary() or 'empty rollouts'})"
+        return f"data: no readable training frames ({skip_log.summary() or 'empty rollouts'})"
 
     def no_val() -> str:
         return (
-            f"--val-fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
-            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use --val-fraction 0"
+            f"val_fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
+            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use val_fraction 0"
         )
 
     progress = loop.run(train_set, val_set, bool(val_refs), config.epochs, progress, provenance, no_data, no_val)
