@@ -505,7 +505,7 @@ def bench_train(
             ppo_runs = (
                 ("PPO, the paper's settings", None, True),
                 ("PPO, the paper's settings, fused_adam false", None, False),
-                ("PPO, ppo_tuned", "ppo_tuned", True),
+                ("PPO, ppo_best", "ppo_best", True),
             )
             for label, name, fused in ppo_runs:
                 config = load_config("ppo", name, n_envs=n_envs, fused_adam=fused)

@@ -15,7 +15,7 @@ from typing import Any
 
 from sb3_worldmodel._version import __version__
 from sb3_worldmodel.errors import Terminated, UserError
-from sb3_worldmodel.files import atomic_write, check_output_file, shipped_names
+from sb3_worldmodel.files import atomic_write, check_output_file
 from sb3_worldmodel.parallel.backend import BACKENDS, BackendConfig
 from sb3_worldmodel.parallel.lifetime import sigterm_as_interrupt
 
@@ -295,7 +295,7 @@ def _train(args: argparse.Namespace) -> None:
     "agent on pixels) into an agent folder; rerun the same command to resume.",
 )
 def _register_train(parser: argparse.ArgumentParser) -> None:
-    from sb3_worldmodel.agents.registry import ALGOS
+    from sb3_worldmodel.agents.registry import ALGOS, shipped_config_names
     from sb3_worldmodel.agents.train import train_agent
     from sb3_worldmodel.dream_config import DreamConfig
 
@@ -315,7 +315,7 @@ def _register_train(parser: argparse.ArgumentParser) -> None:
         "--config",
         metavar="FILE|NAME",
         help="YAML config over the paper's defaults (its base: key names a config it starts from), or the name "
-        "of a shipped one (train/agents/NAME.yaml: " + ", ".join(shipped_names("agents")) + ")",
+        "of a shipped one (train/agents/NAME.yaml: " + ", ".join(shipped_config_names()) + ")",
     )
     parser.add_argument(
         "--max-steps",

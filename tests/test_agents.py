@@ -44,7 +44,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_yaml_configs_are_the_paper_defaults():
-    for algo in ("cmaes", "ppo", "ddpg", "sac", "tqc", "crossq"):
+    for algo in ("cmaes", "ppo", "ddpg"):
         config = load_config(algo, TRAIN_DIR / f"{algo}.yaml")
         assert config == load_config(algo)
     ppo = load_config("ppo")
@@ -80,35 +80,36 @@ def test_config_overrides_and_errors(tmp_path):
 
 
 def test_config_base_settings_are_overridden_by_the_file(tmp_path, monkeypatch):
-    (tmp_path / "short.yaml").write_text("algo: sac\nbase: sac_repeat2\ntimesteps: 2000\n")
+    (tmp_path / "short.yaml").write_text("algo: sac\nbase: ablations/sac_repeat2\ntimesteps: 2000\n")
     (tmp_path / "nstep.yaml").write_text("base: short.yaml\nn_steps: 5\n")  # a file base: beside this one
     config = load_config("sac", tmp_path / "nstep.yaml", learning_starts=100)
-    expected = dataclasses.replace(load_config("sac", "sac_repeat2"), timesteps=2000, n_steps=5, learning_starts=100)
+    repeat2 = load_config("sac", "ablations/sac_repeat2")
+    expected = dataclasses.replace(repeat2, timesteps=2000, n_steps=5, learning_starts=100)
     assert config == expected
     (tmp_path / "loop.yaml").write_text("base: loop2.yaml\n")
     (tmp_path / "loop2.yaml").write_text("base: loop.yaml\n")
     with pytest.raises(UserError, match=r"loop2.yaml': base: '.*loop.yaml' makes a cycle of bases"):
         load_config("sac", tmp_path / "loop.yaml")
-    (tmp_path / "other.yaml").write_text("base: ppo_tuned\n")
-    with pytest.raises(UserError, match=r"other.yaml': base: config 'ppo_tuned': is a config for 'ppo', not 'sac'"):
+    (tmp_path / "other.yaml").write_text("base: ppo_best\n")
+    with pytest.raises(UserError, match=r"other.yaml': base: config 'ppo_best': is a config for 'ppo', not 'sac'"):
         load_config("sac", tmp_path / "other.yaml")
-    (tmp_path / "tqc.yaml").write_text("algo: tqc\nbase: sac_repeat2\nn_critics: 3\n")  # TQC has all of SAC's settings
+    (tmp_path / "tqc.yaml").write_text("algo: tqc\nbase: ablations/sac_repeat2\nn_critics: 3\n")  # TQC has SAC's
     tqc = load_config("tqc", tmp_path / "tqc.yaml")
-    sac = dataclasses.asdict(load_config("sac", "sac_repeat2"))
+    sac = dataclasses.asdict(load_config("sac", "ablations/sac_repeat2"))
     assert tqc.n_critics == 3 and {key: value for key, value in dataclasses.asdict(tqc).items() if key in sac} == sac
-    (tmp_path / "sac.yaml").write_text("algo: sac\nbase: tqc_tuned\n")  # ... but SAC lacks TQC's
-    with pytest.raises(UserError, match=r"sac.yaml': base: config 'tqc_tuned': is a config for 'tqc', not 'sac'"):
+    (tmp_path / "sac.yaml").write_text("algo: sac\nbase: tqc_best\n")  # ... but SAC lacks TQC's
+    with pytest.raises(UserError, match=r"sac.yaml': base: config 'tqc_best': is a config for 'tqc', not 'sac'"):
         load_config("sac", tmp_path / "sac.yaml")
-    with pytest.raises(UserError, match="config 'sac_tuned': is a config for 'sac', not 'tqc'"):  # only as a base
-        load_config("tqc", "sac_tuned")
+    with pytest.raises(UserError, match="config 'sac_best': is a config for 'sac', not 'tqc'"):  # only as a base
+        load_config("tqc", "sac_best")
     (tmp_path / "missing.yaml").write_text("base: sac_fast\n")
     with pytest.raises(UserError, match="base: config 'sac_fast': no such file, and no shipped config"):
         load_config("sac", tmp_path / "missing.yaml")
-    (tmp_path / "sac_tuned").write_text("timesteps: 7\n")  # a bare base name is the shipped config, not this file
-    (tmp_path / "bare.yaml").write_text("base: sac_tuned\n")
+    (tmp_path / "sac_best").write_text("timesteps: 7\n")  # a bare base name is the shipped config, not this file
+    (tmp_path / "bare.yaml").write_text("base: sac_best\n")
     monkeypatch.chdir(tmp_path)
-    assert load_config("sac", "bare.yaml") == load_config("sac", TRAIN_DIR / "sac_tuned.yaml")
-    (tmp_path / "list.yaml").write_text("base: [sac_tuned]\n")
+    assert load_config("sac", "bare.yaml") == load_config("sac", TRAIN_DIR / "sac_best.yaml")
+    (tmp_path / "list.yaml").write_text("base: [sac_best]\n")
     with pytest.raises(UserError, match="base: must name a shipped config or a YAML file"):
         load_config("sac", tmp_path / "list.yaml")
 
@@ -153,7 +154,7 @@ def _episodes(path: Path) -> list[dict]:
 def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
     out = tmp_path / "ppo"
     config = {**SB3_TEST_CONFIG, "batch_size": 20}  # 8 gradient steps per update, not the paper's 32 (CI time)
-    unfused = {**config, "fused_adam": False}  # torch's default Adam, as runs trained before fused_adam existed
+    unfused = {**config, "fused_adam": False}  # torch's default Adam
     train_agent("ppo", out, wm_path, config=unfused, timesteps=200, device="cpu", progress_bar=False)
     info = json.loads((out / "agent.json").read_text())
     assert info["algo"] == "ppo" and info["obs"] == "world_model" and info["status"] == "done"
@@ -187,14 +188,11 @@ def test_ppo_on_world_model_trains_resumes_and_evaluates(wm_path, tmp_path):
         train_agent("ppo", out, wm_path, config=unfused, timesteps=320, seed=1, device="cpu")
     assert (out / "agent.json").read_bytes() == before
 
-    # Rerunning with more timesteps resumes from the last checkpoint. A run from before fused_adam existed (its
-    # agent.json lacks it), resumed under today's default (fused), records the optimizer its checkpoint has.
-    older = json.loads(before)
-    del older["config"]["fused_adam"]
-    (out / "agent.json").write_text(json.dumps(older))
-    train_agent("ppo", out, wm_path, config=config, timesteps=320, device="cpu", progress_bar=False)
+    # Rerunning with more timesteps resumes from the last checkpoint, its creation time and progress kept.
+    train_agent("ppo", out, wm_path, config=unfused, timesteps=320, device="cpu", progress_bar=False)
     info = json.loads((out / "agent.json").read_text())
     assert info["progress"]["timesteps"] == 320 and info["config"]["fused_adam"] is False
+    assert info["created"] == json.loads(before)["created"] and info["status"] == "done"
     assert len(_episodes(out / "episodes.csv")) == len(episodes) + 2
 
     result = evaluate_agent(out, episodes=2, workers=0, max_episode_steps=50)
@@ -338,14 +336,14 @@ def test_skipped_tile_charge_at_the_skip_charges_where_the_tile_is_left_behind_a
         SB3AgentConfig(skipped_tile_charge="later")
 
 
-def test_ppo_tuned_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):
-    tuned = load_config("ppo", "ppo_tuned")
+def test_ppo_best_levers_train_resume_and_leave_evaluation_alone(wm_path, tmp_path):
+    tuned = load_config("ppo", "ppo_best")
     assert tuned.use_sde and not tuned.normalize_reward and tuned.lr_schedule == "linear" and tuned.no_progress_patience
     small = {"n_steps": 40, "batch_size": 40, "n_epochs": 2, "no_progress_patience": 10, "timesteps": 160}
-    # ppo_tuned leaves reward normalisation off (results.md); on here, to test that resuming keeps its statistics
+    # ppo_best leaves reward normalisation off (results.md); on here, to test that resuming keeps its statistics
     small["normalize_reward"] = True
     config = dataclasses.replace(tuned, **SB3_TEST_CONFIG, **small)
-    out = tmp_path / "ppo_tuned"
+    out = tmp_path / "ppo_best"
     train_agent("ppo", out, wm_path, config=config, device="cpu", progress_bar=False)
     assert (out / "vec_normalize.pkl").is_file()
     # training episodes end on no progress (the Brownian-free start of PPO rarely finds new tiles in 10 steps)
@@ -879,10 +877,13 @@ def test_mapped_training_env_feeds_the_world_model_car_racing_actions(action_map
 
 @pytest.mark.parametrize(
     ("algo", "name", "sac_name", "own"),
-    [("tqc", "tqc_tuned", "sac_tuned", {}), ("crossq", "crossq_nstep3", "sac_nstep3", {"policy_delay": 1})],
+    [
+        ("tqc", "tqc_best", "ablations/sac_tuned", {}),
+        ("crossq", "crossq_best", "ablations/sac_nstep3", {"policy_delay": 1}),
+    ],
 )
 def test_a_recipe_for_another_algorithm_keeps_every_setting_of_its_sac_recipe(algo, name, sac_name, own):
-    """tqc_tuned is sac_tuned with distributional critics; crossq_nstep3 is sac_nstep3 without target critics, its
+    """tqc_best is sac_tuned with distributional critics; crossq_best is sac_nstep3 without target critics, its
     actor updated at every gradient step as SAC's is."""
     sac, other = load_config("sac", sac_name), load_config(algo, name)
     shared = {f.name for f in dataclasses.fields(sac)} & {f.name for f in dataclasses.fields(other)}
@@ -892,28 +893,37 @@ def test_a_recipe_for_another_algorithm_keeps_every_setting_of_its_sac_recipe(al
 
 
 def test_sac_repeat2_is_sac_tuned_with_each_action_held_for_two_frames():
-    tuned, repeat2 = load_config("sac", "sac_tuned"), load_config("sac", "sac_repeat2")
+    tuned, repeat2 = load_config("sac", "ablations/sac_tuned"), load_config("sac", "ablations/sac_repeat2")
     assert repeat2 == dataclasses.replace(tuned, action_repeat=2, timesteps=100_000), "drifted from sac_tuned"
 
 
 def test_sac_nstep3_is_sac_repeat2_with_three_step_returns_for_longer():
-    repeat2, nstep3 = load_config("sac", "sac_repeat2"), load_config("sac", "sac_nstep3")
+    repeat2, nstep3 = load_config("sac", "ablations/sac_repeat2"), load_config("sac", "ablations/sac_nstep3")
     assert nstep3 == dataclasses.replace(repeat2, n_steps=3, timesteps=150_000), "drifted from sac_repeat2"
 
 
 def test_sac_sampled_is_sac_nstep3_acting_by_sampling():
-    nstep3, sampled = load_config("sac", "sac_nstep3"), load_config("sac", "sac_sampled")
+    nstep3, sampled = load_config("sac", "ablations/sac_nstep3"), load_config("sac", "ablations/sac_sampled")
     assert sampled == dataclasses.replace(nstep3, deterministic=False), "drifted from sac_nstep3"
 
 
-def test_sac_tiles_is_sac_sampled_charging_skipped_tiles_at_the_skip():
-    sampled, tiles = load_config("sac", "sac_sampled"), load_config("sac", "sac_tiles")
+def test_a_renamed_config_loads_its_new_settings_with_a_warning_and_a_removed_one_says_why():
+    with pytest.warns(FutureWarning, match="config 'sac_tiles' is now 'sac_best'"):
+        assert load_config("sac", "sac_tiles") == load_config("sac", "sac_best")
+    with pytest.warns(FutureWarning, match="config 'sac_nstep3' is now 'ablations/sac_nstep3'"):
+        assert load_config("sac", "sac_nstep3") == load_config("sac", "ablations/sac_nstep3")
+    with pytest.raises(UserError, match="config 'tqc': no longer shipped; it restated tqc's defaults"):
+        load_config("tqc", "tqc")
+
+
+def test_sac_best_is_sac_sampled_charging_skipped_tiles_at_the_skip():
+    sampled, tiles = load_config("sac", "ablations/sac_sampled"), load_config("sac", "sac_best")
     expected = dataclasses.replace(sampled, skipped_tile_penalty=10.0, skipped_tile_charge="skip")
     assert tiles == expected, "drifted from sac_sampled (pretrained:sac-wm2-quick was trained with these settings)"
 
 
 def test_sac_tuned_with_clip_brake_records_it_and_evaluates_through_it(wm_path, tmp_path):
-    tuned = load_config("sac", "sac_tuned")
+    tuned = load_config("sac", "ablations/sac_tuned")
     assert tuned.action_map == "clip_brake" and tuned.no_progress_penalty > 0 and tuned.gradient_steps == 2
     out = tmp_path / "sac_clip_brake"
     small = {"timesteps": 60, "eval_every": 60, "learning_starts": 10, "batch_size": 16}

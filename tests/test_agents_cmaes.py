@@ -21,7 +21,6 @@ from sb3_worldmodel.agents import (
     squash_actions,
     train_agent,
 )
-from sb3_worldmodel.curves import read_learning_curve
 from sb3_worldmodel.envs import make_raw_env
 from sb3_worldmodel.errors import UserError
 from sb3_worldmodel.evaluate import evaluate_agent
@@ -123,27 +122,20 @@ def test_cmaes_parallel_run_equals_resumed_serial_run(wm_path, tmp_path):
     assert len(result.returns) == 2 and result.seeds == [1_000_000, 1_000_001]
 
 
-def test_a_run_begun_before_env_steps_were_counted_resumes_in_its_own_columns(wm_path, tmp_path):
-    """Its CSVs keep their header (no env_steps column) and its curve stays in generations."""
+def test_a_state_of_another_format_or_run_is_refused_and_left_alone(wm_path, tmp_path):
     out = tmp_path / "old"
     train_agent("cmaes", out, wm_path, config=CMAES_TEST_CONFIG, generations=1, workers=0, progress_bar=False)
-    for name in ("generations.csv", "selection.csv"):
-        rows = _read_csv(out / name)
-        with open(out / name, "w", newline="") as file:
-            writer = csv.DictWriter(file, [k for k in rows[0] if k != "env_steps"], extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
-    state = pickle.loads((out / "es_state.pkl").read_bytes())
-    del state["env_steps"]
-    (out / "es_state.pkl").write_bytes(pickle.dumps(state))
-
-    train_agent("cmaes", out, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=0, progress_bar=False)
-    for name in ("generations.csv", "selection.csv"):
-        with open(out / name, newline="") as file:
-            lines = list(csv.reader(file))
-        assert "env_steps" not in lines[0] and len(lines) == 3 and {len(line) for line in lines} == {len(lines[0])}
-    assert read_learning_curve(out).unit == "generations"
-    assert json.loads((out / "agent.json").read_text())["env_frames"] == 2 * 4 * 50 + 2 * 2 * 50
+    state_path = out / "es_state.pkl"
+    state = pickle.loads(state_path.read_bytes())
+    assert state.version == 2 and state.generation == 1 and state.settings["popsize"] == CMAES_TEST_CONFIG["popsize"]
+    with pytest.raises(UserError, match=r"the run there has trials 1, not 2; rerun with the same trials"):
+        train_agent("cmaes", out, wm_path, config={**CMAES_TEST_CONFIG, "trials": 2}, generations=2, workers=0)
+    release_0_1 = {"version": 1, "es": state.es, "generation": 1}  # the dict release 0.1 wrote
+    state_path.write_bytes(pickle.dumps(release_0_1))
+    with pytest.raises(UserError, match=r"es_state.pkl': not of this sb3-worldmodel's state format 2; delete it"):
+        train_agent("cmaes", out, wm_path, config=CMAES_TEST_CONFIG, generations=2, workers=0, progress_bar=False)
+    assert pickle.loads(state_path.read_bytes()).keys() == release_0_1.keys()
+    assert len(_read_csv(out / "generations.csv")) == 1
 
 
 def test_a_run_killed_after_its_last_generation_is_marked_done_on_rerun(wm_path, tmp_path):
@@ -212,9 +204,10 @@ def test_controller_files_keep_their_squashing(tmp_path):
         LinearController.from_params(params, squash=squash).save(tmp_path / f"{squash}.npz")
         assert LinearController.load(tmp_path / f"{squash}.npz").squash == squash
     weight, bias = LinearController.from_params(params).weight, LinearController.from_params(params).bias
-    with open(tmp_path / "legacy.npz", "wb") as file:  # written before the squashing was recorded
+    with open(tmp_path / "unsquashed.npz", "wb") as file:  # a file without its squashing is not a controller file
         np.savez(file, weight=weight, bias=bias)
-    assert LinearController.load(tmp_path / "legacy.npz").squash == "affine"
+    with pytest.raises(UserError, match=r"controller '.*unsquashed.npz': not a controller file \('squash is not"):
+        LinearController.load(tmp_path / "unsquashed.npz")
 
 
 def test_no_progress_patience_cuts_training_episodes_only(wm_path, tmp_path):
@@ -249,12 +242,12 @@ def test_cmaes_tiles_is_cmaes_tuned_with_the_skipped_tile_charge():
 
     from sb3_worldmodel.agents import load_config
 
-    tuned, tiles = load_config("cmaes", "cmaes_tuned"), load_config("cmaes", "cmaes_tiles")
+    tuned, tiles = load_config("cmaes", "ablations/cmaes_tuned"), load_config("cmaes", "ablations/cmaes_tiles")
     assert tuned.skipped_tile_penalty == 0.0 and tiles.skipped_tile_penalty == 30.0
     assert dataclasses.replace(tiles, skipped_tile_penalty=0.0) == tuned
 
 
-def test_cmaes_pop24_is_cmaes_tiles_with_pycmas_default_population():
+def test_cmaes_best_is_cmaes_tiles_with_pycmas_default_population():
     import dataclasses
 
     import cma
@@ -262,7 +255,7 @@ def test_cmaes_pop24_is_cmaes_tiles_with_pycmas_default_population():
     from sb3_worldmodel.agents import load_config
     from sb3_worldmodel.agents.controller import LinearController
 
-    tiles, pop24 = load_config("cmaes", "cmaes_tiles"), load_config("cmaes", "cmaes_pop24")
+    tiles, pop24 = load_config("cmaes", "ablations/cmaes_tiles"), load_config("cmaes", "cmaes_best")
     pycma_default = cma.CMAEvolutionStrategy(np.zeros(LinearController.n_params()), 0.1, {"verbose": -9}).popsize
     assert pop24.popsize == pycma_default == 24
     assert dataclasses.replace(pop24, popsize=tiles.popsize) == tiles

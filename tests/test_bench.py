@@ -39,7 +39,7 @@ def test_bench_train_section_reports_ppo_against_the_env_and_gradient_step_costs
         "env + world model (random actions)",
         "PPO, the paper's settings",
         "PPO, the paper's settings, fused_adam false",
-        "PPO, ppo_tuned",
+        "PPO, ppo_best",
         "DDPG",
         "DDPG, fused_adam false",
         "SAC",

@@ -182,12 +182,12 @@ def test_bad_pipeline_settings_are_named(tmp_path):
 def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_config(tmp_path, monkeypatch):
     override = tmp_path / "override.yaml"
     override.write_text(
-        "agents: {ppo: {config: ppo_tuned, timesteps: 1000}}\n"
+        "agents: {ppo: {config: ppo_best, timesteps: 1000}}\n"
         "baseline_agents: {ppo: {config: ppo, n_envs: 2}}\n"
         "wm2_agents: {ppo: {batch_size: 64}}\n"
     )
     config = load_pipeline_config("smoke", override)
-    tuned = load_config("ppo", "ppo_tuned")
+    tuned = load_config("ppo", "ppo_best")
     wm1, wm2, baseline = (load_config("ppo", config.agent_settings("ppo", c)) for c in ("wm1", "wm2", "baseline"))
     assert (wm1.timesteps, wm1.n_steps, wm1.use_sde, wm1.batch_size) == (1000, tuned.n_steps, True, tuned.batch_size)
     assert (wm2.timesteps, wm2.n_steps, wm2.batch_size) == (1000, tuned.n_steps, 64)  # over agents, on WM2 only
@@ -202,10 +202,10 @@ def test_agent_sections_apply_per_column_and_a_config_key_starts_from_that_confi
     assert here.to_dict() == elsewhere.to_dict()
     assert load_config("ppo", elsewhere.agent_settings("ppo", "wm2")).n_steps == 48
     override.write_text("agents: {ppo: {config: no_such_config}}\n")
-    with pytest.raises(UserError, match="agents: ppo: config 'no_such_config'.*shipped: .*ppo_tuned"):
+    with pytest.raises(UserError, match="agents: ppo: config 'no_such_config'.*shipped: .*ppo_best"):
         load_pipeline_config("smoke", override)
-    override.write_text("baseline_agents: {ppo: {config: sac_tuned}}\n")
-    with pytest.raises(UserError, match="baseline_agents: ppo: config 'sac_tuned': is a config for 'sac', not 'ppo'"):
+    override.write_text("baseline_agents: {ppo: {config: sac_best}}\n")
+    with pytest.raises(UserError, match="baseline_agents: ppo: config 'sac_best': is a config for 'sac', not 'ppo'"):
         load_pipeline_config("smoke", override)
     override.write_text("wm2_agents: {ppo: {config: 3}}\n")
     with pytest.raises(UserError, match="wm2_agents: ppo: config: must be the name"):
@@ -316,11 +316,11 @@ def test_runs_above_one_add_a_test_split_study_per_agent_that_fills_its_table1_c
     assert cma_row.split(" | ")[3].startswith(f"[{study['summary']['mean']['value']:.1f} [") and "n = 2" in cma_row
 
 
-def test_the_solve_preset_trains_its_wm2_controller_with_cmaes_pop24():
+def test_the_solve_preset_trains_its_wm2_controller_with_cmaes_best():
     import dataclasses
 
     from sb3_worldmodel.agents.registry import load_config
     from sb3_worldmodel.pipeline.config import load_pipeline_config
 
     solve = load_config("cmaes", load_pipeline_config("solve").agent_settings("cmaes", "wm2"))
-    assert solve == dataclasses.replace(load_config("cmaes", "cmaes_pop24"), batch_episodes=4)
+    assert solve == dataclasses.replace(load_config("cmaes", "cmaes_best"), batch_episodes=4)

@@ -17,36 +17,28 @@ import math
 import os
 import pickle
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sb3_worldmodel.agents.configs import CMAESConfig
-from sb3_worldmodel.agents.controller import LEGACY_SQUASH, LinearController
+from sb3_worldmodel.agents.controller import LinearController
 from sb3_worldmodel.agents.dream import DreamRunner
 from sb3_worldmodel.agents.episodes import AgentSpec, make_runner
-from sb3_worldmodel.agents.folder import (
-    AGENT_FILE,
-    SEED_LIMIT,
-    TRAIN_SEED_BASE,
-    check_resume,
-    new_agent_info,
-    read_agent_info,
-    truncate_csv,
-)
+from sb3_worldmodel.agents.folder import SEED_LIMIT, TRAIN_SEED_BASE, RunFolder
 from sb3_worldmodel.agents.lockstep import batch_slices
 from sb3_worldmodel.agents.registry import CMAES, Algorithm
 from sb3_worldmodel.dream import DreamConfig
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write, write_json
+from sb3_worldmodel.files import atomic_write
 from sb3_worldmodel.parallel.backend import BackendConfig, available_cpus
 from sb3_worldmodel.wrappers import load_world_model
 
 STATE_FILE = "es_state.pkl"
 BEST_CANDIDATE_FILE = "best_candidate.npz"
-STATE_VERSION = 1
+STATE_VERSION = 2
+"""The format of ``es_state.pkl`` (:class:`CMAESState`); 1 was a dict of release 0.1."""
 
 
 def generation_seeds(seed: int, generation: int, trials: int) -> list[int]:
@@ -91,14 +83,8 @@ def _batches(episodes: int, config: CMAESConfig) -> int:
 
 
 def _append_csv(path: Path, header: list[str], row: list[Any]) -> None:
-    """Append ``row`` under ``header``; to a file begun by an older version, only the columns its header has."""
+    """Append ``row``, under ``header`` when the file is new."""
     new = not path.is_file() or path.stat().st_size == 0
-    if not new:
-        with open(path, newline="") as file:
-            existing = next(csv.reader(file), header)
-        if existing != header:
-            values = dict(zip(header, row, strict=True))
-            header, row = existing, [values.get(name) for name in existing]
     with open(path, "a", newline="") as file:
         writer = csv.writer(file)
         if new:
@@ -167,71 +153,37 @@ def train_cmaes(
     from tqdm.auto import tqdm
 
     config = config or CMAESConfig()
-    out = Path(out_dir)
-    # pycma fails from the second generation on with 2 candidates (its step-size injection needs more)
-    if config.popsize < 3 or config.trials < 1 or config.generations < 1 or config.sigma0 <= 0:
-        raise UserError(
-            "cmaes needs popsize >= 3, trials >= 1, generations >= 1 and sigma0 > 0; got "
-            f"{config.popsize}, {config.trials}, {config.generations}, {config.sigma0}"
-        )
+    _check_config(config)
     workers = _resolve_workers(config, backend)
-    previous = check_resume(out, CMAES.name, world_model)
+    folder = RunFolder(out_dir, CMAES.name, world_model)
     wm_config = load_world_model(world_model).config
-    obs_size, action_dim = wm_config.obs_size, wm_config.action_dim
-    n_params = LinearController.n_params(obs_size, action_dim)
-    files = CMAES.model_files
-
-    state_path = out / STATE_FILE
-    if previous is not None and state_path.is_file():
-        state = _load_state(state_path, config, seed, dream)
-        if state["generation"] >= config.generations:
-            print(f"{out}: already trained for {state['generation']} generations; nothing to do")
-            _mark_done(out, state, dream)  # a run killed after its last generation's state was saved
-            return out
+    shape = (wm_config.obs_size, wm_config.action_dim)
+    state_path = folder.path / STATE_FILE
+    settings = _resume_settings(config, seed, dream)
+    if folder.previous is not None and state_path.is_file():
+        state = CMAESState.load(state_path, settings)
+        if state.generation >= config.generations:
+            print(f"{folder.path}: already trained for {state.generation} generations; nothing to do")
+            _finish(folder, state)  # a run killed after its last generation's state was saved
+            return folder.path
     else:
-        state = {
-            "version": STATE_VERSION,
-            "es": _new_es(n_params, config, seed),
-            "generation": 0,
-            "best_score": -math.inf,
-            "best_generation": None,
-            "best_candidate_return": -math.inf,
-            "env_frames": 0,
-            "env_steps": 0,
-            "seed": seed,
-            "popsize": config.popsize,
-            "trials": config.trials,
-            "sigma0": config.sigma0,
-            "squash": config.squash,
-            "no_progress_patience": config.no_progress_patience,
-            "skipped_tile_penalty": config.skipped_tile_penalty,
-            "batch_episodes": config.batch_episodes,
-            "dream": None if dream is None else dream.to_dict(),
-            "dream_steps": 0,
-        }
-    es, start = state["es"], state["generation"]
-    info = new_agent_info(
-        "cmaes",
-        out,
+        state = CMAESState(_new_es(LinearController.n_params(*shape), config, seed), settings)
+    start = state.generation
+    info = folder.start(
         config,
         seed,
-        world_model,
+        state.progress(),
+        logs={"generations.csv": "generation", "selection.csv": "generation"},
+        done=start,
         extra_seeds={"train": "generation g: sb3_worldmodel.agents.cmaes.generation_seeds(seed, g, trials)"},
+        controller={"obs_size": shape[0], "action_dim": shape[1], "n_params": LinearController.n_params(*shape)},
+        dream=settings["dream"],
     )
-    info["controller"] = {"obs_size": obs_size, "action_dim": action_dim, "n_params": n_params}
-    info["dream"] = None if dream is None else dream.to_dict()
-    if previous is not None:
-        info["created"] = previous.get("created", info["created"])
-    info["progress"] = _progress(state)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / AGENT_FILE, info)
-    for name in ("generations.csv", "selection.csv"):
-        truncate_csv(out / name, "generation", start)
 
     from torch.utils.tensorboard import SummaryWriter
 
-    tb = SummaryWriter(str(out / "tb"), purge_step=start + 1 if start else None)
-    selection_seeds = info["seeds"]["selection"]
+    log = _GenerationLog(folder.path, SummaryWriter(str(folder.path / "tb"), purge_step=start + 1 if start else None))
+    bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     spec = AgentSpec(
         world_model=str(Path(world_model).resolve()),
         fast_env=config.fast_env,
@@ -241,144 +193,201 @@ def train_cmaes(
         skipped_tile_penalty=config.skipped_tile_penalty,
         batch_episodes=config.batch_episodes,
     )
-    dreaming = (
-        contextlib.nullcontext(None)
-        if dream is None
-        else DreamRunner(world_model, dream, config.fast_env, config.squash)
-    )
-    bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     try:
         with contextlib.ExitStack() as stack:
-            runner = stack.enter_context(
-                make_runner(
-                    spec, workers, backend=backend, max_workers=_batches(config.popsize * config.trials, config)
-                )
-            )
-            dreams = stack.enter_context(dreaming)
-            selector = runner  # model selection plays CarRacing's own episodes, never the training-only cut
-            if config.no_progress_patience is not None or config.skipped_tile_penalty:
-                plain = dataclasses.replace(spec, no_progress_patience=None, skipped_tile_penalty=0.0)
-                selector = stack.enter_context(
-                    make_runner(plain, workers, backend=backend, max_workers=_batches(config.eval_episodes, config))
-                )
+            scorer = _Scorer(stack, spec, config, workers, backend, world_model, dream)
             for generation in range(start, config.generations):
-                began = time.perf_counter()
-                solutions = es.ask()
-                seeds = generation_seeds(seed, generation, config.trials)
-                if dreams is None:
-                    returns, lengths = runner.run(seeds, params=solutions)
-                    frames = int(lengths.sum())
-                else:
-                    real_before = dreams.real_frames
-                    returns, lengths = dreams.run(seeds, params=solutions)
-                    state["dream_steps"] += int(lengths.sum())
-                    frames = dreams.real_frames - real_before
-                state["env_frames"] = state.get("env_frames", 0) + frames
-                if state.get("env_steps") is not None:  # None: resumed from a state written before it was counted
-                    state["env_steps"] += frames
-                fitness = returns.mean(axis=1)
-                es.tell(solutions, (-fitness).tolist())  # cma minimises
-                done = generation + 1
-                best_index = int(np.argmax(fitness))
-                if fitness[best_index] > state["best_candidate_return"]:
-                    state["best_candidate_return"] = float(fitness[best_index])
-                    LinearController.from_params(solutions[best_index], obs_size, action_dim, config.squash).save(
-                        out / BEST_CANDIDATE_FILE
-                    )
-                mean_controller = LinearController.from_params(np.asarray(es.mean), obs_size, action_dim, config.squash)
-                mean_controller.save(out / files["last"])
-                row = [done, float(fitness.max()), float(fitness.mean()), float(fitness.min()), float(es.sigma)]
-                env_steps = state.get("env_steps")
-                _append_csv(
-                    out / "generations.csv",
-                    ["generation", "best", "mean", "worst", "sigma", "seconds", "env_steps"],
-                    [*row, round(time.perf_counter() - began, 3), env_steps],
-                )
-                for tag, value in zip(("best_return", "mean_return", "worst_return", "sigma"), row[1:], strict=True):
-                    tb.add_scalar(f"cmaes/{tag}", value, done)
-                if done % config.eval_every == 0 or done == config.generations:
-                    scores, lengths = selector.run(selection_seeds, params=[mean_controller.params])
-                    scores = scores[0]
-                    state["env_frames"] += int(lengths.sum())
-                    if scores.mean() > state["best_score"]:
-                        state["best_score"], state["best_generation"] = float(scores.mean()), done
-                        mean_controller.save(out / files["best"])
-                    _append_csv(
-                        out / "selection.csv",
-                        ["generation", "mean", "std", "min", "max", "best", "env_steps"],
-                        [
-                            done,
-                            float(scores.mean()),
-                            float(scores.std()),
-                            float(scores.min()),
-                            float(scores.max()),
-                            state["best_score"],
-                            env_steps,
-                        ],
-                    )
-                    tb.add_scalar("eval/mean_return", float(scores.mean()), done)
-                    tb.add_scalar("eval/best_return", state["best_score"], done)
-                tb.flush()
-                state["generation"] = done
-                atomic_write(state_path, lambda tmp: Path(tmp).write_bytes(pickle.dumps(state)))
+                mean_controller = _generation(state, scorer, config, seed, generation, shape, folder.path, log)
+                if state.generation % config.eval_every == 0 or state.generation == config.generations:
+                    _select(state, scorer, mean_controller, info["seeds"]["selection"], folder.path, log)
+                log.tb.flush()
+                state.save(state_path)
                 bar.update(1)
-                bar.set_postfix(best=f"{row[1]:.1f}", mean=f"{row[2]:.1f}", sigma=f"{row[4]:.3f}")
+                bar.set_postfix(best=f"{log.row[1]:.1f}", mean=f"{log.row[2]:.1f}", sigma=f"{log.row[4]:.3f}")
     finally:
         bar.close()
-        tb.close()
-    _mark_done(out, state, dream)
-    return out
+        log.close()
+    _finish(folder, state)
+    return folder.path
 
 
-def _mark_done(out: Path, state: dict[str, Any], dream: DreamConfig | None) -> None:
-    """Record the finished run's progress and frame count in agent.json."""
-    info = read_agent_info(out)
-    info["status"] = "done"
-    info["progress"] = _progress(state)
-    info["env_frames"] = state.get("env_frames", 0)
-    if dream is not None:
-        info["dream_steps"] = state["dream_steps"]
-    write_json(out / AGENT_FILE, info)
+def _check_config(config: CMAESConfig) -> None:
+    # pycma fails from the second generation on with 2 candidates (its step-size injection needs more)
+    if config.popsize < 3 or config.trials < 1 or config.generations < 1 or config.sigma0 <= 0:
+        raise UserError(
+            "cmaes needs popsize >= 3, trials >= 1, generations >= 1 and sigma0 > 0; got "
+            f"{config.popsize}, {config.trials}, {config.generations}, {config.sigma0}"
+        )
 
 
-def _progress(state: dict[str, Any]) -> dict[str, Any]:
-    best = state["best_score"]
+def _resume_settings(config: CMAESConfig, seed: int, dream: DreamConfig | None) -> dict[str, Any]:
+    """The settings a resumed run must share with the one it continues (the rest may change, e.g. generations)."""
     return {
-        "generations": state["generation"],
-        "best_score": None if best == -math.inf else best,
-        "best_generation": state["best_generation"],
-        "env_frames": state.get("env_frames", 0),
-        **({"dream_steps": state["dream_steps"]} if state.get("dream") is not None else {}),
+        "seed": seed,
+        "popsize": config.popsize,
+        "trials": config.trials,
+        "sigma0": config.sigma0,
+        "squash": config.squash,
+        "no_progress_patience": config.no_progress_patience,
+        "batch_episodes": config.batch_episodes,
+        "skipped_tile_penalty": config.skipped_tile_penalty,
+        "dream": None if dream is None else dream.to_dict(),
     }
 
 
-def _load_state(path: Path, config: CMAESConfig, seed: int, dream: DreamConfig | None) -> dict[str, Any]:
-    try:
-        state = pickle.loads(path.read_bytes())
-    except Exception as exc:  # a damaged pickle raises many kinds
-        raise UserError(f"CMA-ES state '{path}': unreadable ({exc}); delete it to start the run afresh") from None
-    if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
-        raise UserError(f"CMA-ES state '{path}': not a state this sb3-worldmodel wrote")
-    state.setdefault("squash", LEGACY_SQUASH)  # a state written before the squashing was a setting
-    state.setdefault("no_progress_patience", None)
-    state.setdefault("batch_episodes", 1)  # written before episodes were batched
-    state.setdefault("skipped_tile_penalty", 0.0)
-    state.setdefault("env_steps", None)  # written before training-episode frames were counted apart: unknown
-    fixed: Sequence[tuple[str, Any]] = (
-        ("seed", seed),
-        ("popsize", config.popsize),
-        ("trials", config.trials),
-        ("sigma0", config.sigma0),
-        ("squash", config.squash),
-        ("no_progress_patience", config.no_progress_patience),
-        ("batch_episodes", config.batch_episodes),
-        ("skipped_tile_penalty", config.skipped_tile_penalty),
-        ("dream", None if dream is None else dream.to_dict()),
-    )
-    for key, value in fixed:
-        if state.get(key) != value:
+@dataclasses.dataclass
+class CMAESState:
+    """Everything a CMA-ES run resumes from, pickled to ``es_state.pkl`` after every generation."""
+
+    es: Any
+    """pycma's ``CMAEvolutionStrategy``, its random generator inside (:class:`SeededNormal`)."""
+    settings: dict[str, Any]
+    """The settings a resumed run must share (:func:`_resume_settings`)."""
+    generation: int = 0
+    """Generations done."""
+    best_score: float = -math.inf
+    """The best model-selection mean so far."""
+    best_generation: int | None = None
+    """The generation it came from."""
+    best_candidate_return: float = -math.inf
+    """The best candidate's fitness so far (``best_candidate.npz``)."""
+    env_frames: int = 0
+    """Real env frames: training episodes, selection episodes and (dreaming) the dreams' fresh first frames."""
+    env_steps: int = 0
+    """The candidates' episode steps (selection apart): the x axis of the learning curves."""
+    dream_steps: int = 0
+    """Dreamt steps (training in the dream)."""
+    version: int = STATE_VERSION
+    """The format of this state; a state of another version is refused, not converted."""
+
+    @classmethod
+    def load(cls, path: Path, settings: dict[str, Any]) -> CMAESState:
+        """
+        :raises UserError: unreadable, of another format version, or of a run with other ``settings``
+        """
+        try:
+            state = pickle.loads(path.read_bytes())
+        except Exception as exc:  # a damaged pickle raises many kinds
+            raise UserError(f"CMA-ES state '{path}': unreadable ({exc}); delete it to start the run afresh") from None
+        if not isinstance(state, cls) or state.version != STATE_VERSION:
             raise UserError(
-                f"out_dir '{path.parent}': the run there has {key} {state[key]}, not {value}; "
-                f"rerun with the same {key} to resume it, or choose another out_dir"
+                f"CMA-ES state '{path}': not of this sb3-worldmodel's state format {STATE_VERSION}; delete it to "
+                "start the run afresh"
             )
-    return state
+        for key, value in settings.items():
+            if state.settings.get(key) != value:
+                raise UserError(
+                    f"out_dir '{path.parent}': the run there has {key} {state.settings.get(key)}, not {value}; "
+                    f"rerun with the same {key} to resume it, or choose another out_dir"
+                )
+        return state
+
+    def save(self, path: Path) -> None:
+        atomic_write(path, lambda tmp: Path(tmp).write_bytes(pickle.dumps(self)))
+
+    def progress(self) -> dict[str, Any]:
+        """agent.json's ``progress``."""
+        return {
+            "generations": self.generation,
+            "best_score": None if self.best_score == -math.inf else self.best_score,
+            "best_generation": self.best_generation,
+            "env_frames": self.env_frames,
+            **({"dream_steps": self.dream_steps} if self.settings["dream"] is not None else {}),
+        }
+
+
+class _Scorer:
+    """Where a run's episodes are played: its candidates (the real env or the dream) and its selection checks."""
+
+    def __init__(self, stack, spec, config, workers, backend, world_model, dream) -> None:
+        self.runner = stack.enter_context(
+            make_runner(spec, workers, backend=backend, max_workers=_batches(config.popsize * config.trials, config))
+        )
+        self.dreams = (
+            None
+            if dream is None
+            else stack.enter_context(DreamRunner(world_model, dream, config.fast_env, config.squash))
+        )
+        self.selector = self.runner  # model selection plays CarRacing's own episodes, never the training-only cut
+        if config.no_progress_patience is not None or config.skipped_tile_penalty:
+            plain = dataclasses.replace(spec, no_progress_patience=None, skipped_tile_penalty=0.0)
+            self.selector = stack.enter_context(
+                make_runner(plain, workers, backend=backend, max_workers=_batches(config.eval_episodes, config))
+            )
+
+    def candidates(self, seeds: list[int], solutions: list[np.ndarray], state: CMAESState) -> np.ndarray:
+        """Each candidate's returns on ``seeds``; the frames and dreamt steps counted into ``state``."""
+        if self.dreams is None:
+            returns, lengths = self.runner.run(seeds, params=solutions)
+            frames = int(lengths.sum())
+        else:
+            real_before = self.dreams.real_frames
+            returns, lengths = self.dreams.run(seeds, params=solutions)
+            state.dream_steps += int(lengths.sum())
+            frames = self.dreams.real_frames - real_before
+        state.env_frames += frames
+        state.env_steps += frames
+        return returns
+
+
+def _generation(state, scorer, config, seed, generation, shape, out: Path, log) -> LinearController:
+    """One ask/tell step of the run; the best candidate so far and the new mean written; the mean returned."""
+    began = time.perf_counter()
+    solutions = state.es.ask()
+    fitness = scorer.candidates(generation_seeds(seed, generation, config.trials), solutions, state).mean(axis=1)
+    state.es.tell(solutions, (-fitness).tolist())  # cma minimises
+    state.generation = generation + 1
+    best = int(np.argmax(fitness))
+    if fitness[best] > state.best_candidate_return:
+        state.best_candidate_return = float(fitness[best])
+        LinearController.from_params(solutions[best], *shape, config.squash).save(out / BEST_CANDIDATE_FILE)
+    mean_controller = LinearController.from_params(np.asarray(state.es.mean), *shape, config.squash)
+    mean_controller.save(out / CMAES.model_files["last"])
+    log.generation(state, fitness, float(state.es.sigma), began)
+    return mean_controller
+
+
+def _select(state, scorer, controller: LinearController, seeds: list[int], out: Path, log) -> None:
+    """A model-selection check of the distribution mean on the selection tracks; the best kept."""
+    scores, lengths = scorer.selector.run(seeds, params=[controller.params])
+    scores = scores[0]
+    state.env_frames += int(lengths.sum())
+    if scores.mean() > state.best_score:
+        state.best_score, state.best_generation = float(scores.mean()), state.generation
+        controller.save(out / CMAES.model_files["best"])
+    log.selection(state, scores)
+
+
+class _GenerationLog:
+    """A run's ``generations.csv``, ``selection.csv`` and TensorBoard scalars."""
+
+    GENERATIONS = ["generation", "best", "mean", "worst", "sigma", "seconds", "env_steps"]
+    SELECTION = ["generation", "mean", "std", "min", "max", "best", "env_steps"]
+
+    def __init__(self, out: Path, tb) -> None:
+        self.out, self.tb, self.row = out, tb, []
+
+    def generation(self, state: CMAESState, fitness: np.ndarray, sigma: float, began: float) -> None:
+        """The generation just told: its returns, sigma and seconds since ``began``."""
+        self.row = [state.generation, float(fitness.max()), float(fitness.mean()), float(fitness.min()), sigma]
+        seconds = round(time.perf_counter() - began, 3)
+        _append_csv(self.out / "generations.csv", self.GENERATIONS, [*self.row, seconds, state.env_steps])
+        for tag, value in zip(("best_return", "mean_return", "worst_return", "sigma"), self.row[1:], strict=True):
+            self.tb.add_scalar(f"cmaes/{tag}", value, state.generation)
+
+    def selection(self, state: CMAESState, scores: np.ndarray) -> None:
+        stats = [float(scores.mean()), float(scores.std()), float(scores.min()), float(scores.max())]
+        _append_csv(
+            self.out / "selection.csv", self.SELECTION, [state.generation, *stats, state.best_score, state.env_steps]
+        )
+        self.tb.add_scalar("eval/mean_return", stats[0], state.generation)
+        self.tb.add_scalar("eval/best_return", state.best_score, state.generation)
+
+    def close(self) -> None:
+        self.tb.close()
+
+
+def _finish(folder: RunFolder, state: CMAESState) -> None:
+    """Record the finished run's progress and frame counts in agent.json."""
+    dreamt = {"dream_steps": state.dream_steps} if state.settings["dream"] is not None else {}
+    folder.finish(progress=state.progress(), env_frames=state.env_frames, **dreamt)

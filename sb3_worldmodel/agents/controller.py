@@ -32,8 +32,6 @@ def squash_actions(raw: np.ndarray, squash: str = "clip_brake") -> np.ndarray:
 
 SQUASHES = ("clip_brake", "affine")
 """The action squashings a controller can use (:func:`squash_actions`)."""
-LEGACY_SQUASH = "affine"
-"""The squashing of controller files that do not name one (written before the choice existed)."""
 
 
 class LinearController:
@@ -125,8 +123,7 @@ class LinearController:
             raise UserError(f"controller '{path}': {reason}")
         try:
             with np.load(path) as data:
-                squash = str(data["squash"]) if "squash" in data.files else LEGACY_SQUASH
-                return cls(data["weight"], data["bias"], squash)
+                return cls(data["weight"], data["bias"], str(data["squash"]))
         except (OSError, ValueError, KeyError, AssertionError) as exc:
             raise UserError(f"controller '{path}': not a controller file ({exc})") from None
 

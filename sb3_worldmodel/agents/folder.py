@@ -49,7 +49,7 @@ from sb3_worldmodel.envs.actions import map_actions
 from sb3_worldmodel.envs.factory import env_id, make_raw_env
 from sb3_worldmodel.envs.repeat import repeat_actions
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path
+from sb3_worldmodel.files import atomic_write, file_sha256, not_a_dir, resolve_path, write_json
 from sb3_worldmodel.seeds import SELECTION, TEST, TRAINING, VALIDATION
 
 # torch, SB3 and the world-model wrappers are imported where an agent is made or loaded, so that reading agent
@@ -398,6 +398,61 @@ RESUME_FILES = ("es_state.pkl",)
 def _saved_anything(out_dir: Path, algo: str) -> bool:
     names = [*ALGORITHMS[algo].model_files.values(), *RESUME_FILES]
     return any((out_dir / name).is_file() for name in names)
+
+
+class RunFolder:
+    """
+    The agent folder of one training run, for CMA-ES and the SB3 algorithms alike: whether it resumes a run, its
+    agent.json from start to finish, and its CSV logs cut back to the point a resumed run continues from.
+
+    :param path: the agent folder
+    :param algo: the run's algorithm
+    :param world_model: its world-model checkpoint (None: pixels)
+    :raises UserError: the folder holds something else (:func:`check_resume`)
+    """
+
+    def __init__(self, path: str | os.PathLike, algo: str, world_model: str | os.PathLike | None) -> None:
+        self.path, self.algo, self.world_model = Path(path), algo, world_model
+        self.previous = check_resume(self.path, algo, world_model)
+        """The agent.json of the run this one resumes, or None for a new run."""
+
+    def start(
+        self,
+        config: AgentConfig,
+        seed: int,
+        progress: dict[str, Any],
+        logs: dict[str, str],
+        done: int,
+        extra_seeds: dict[str, Any] | None = None,
+        **fields: Any,
+    ) -> dict[str, Any]:
+        """
+        Write the run's agent.json ("running"; a resumed run keeps its creation time) and cut each CSV of ``logs``
+        (file name -> its step column) back to the rows up to ``done``; return the agent.json content.
+
+        :param fields: further agent.json entries
+        """
+        info = new_agent_info(self.algo, self.path, config, seed, self.world_model, extra_seeds=extra_seeds)
+        if self.previous is not None:
+            info["created"] = self.previous.get("created", info["created"])
+        info["progress"] = progress
+        info.update(fields)
+        self.path.mkdir(parents=True, exist_ok=True)
+        write_json(self.path / AGENT_FILE, info)
+        for name, column in logs.items():
+            truncate_csv(self.path / name, column, done)
+        return info
+
+    def finish(self, progress: dict[str, Any], **fields: Any) -> dict[str, Any]:
+        """
+        Mark the run done in agent.json: ``progress`` over what the run recorded there, ``fields`` set
+        (env_frames, ...); return its content.
+        """
+        info = read_agent_info(self.path)
+        info["progress"] = {**info.get("progress", {}), **progress}
+        info.update(fields, status="done")
+        write_json(self.path / AGENT_FILE, info)
+        return info
 
 
 def mark_failed(out_dir: Path, error: BaseException, written_since: int | None) -> None:

@@ -12,6 +12,7 @@ import importlib.resources
 import io
 import json
 import os
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,15 +162,40 @@ def check_algo(algo: str) -> None:
         raise UserError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
 
 
+RENAMED_CONFIGS: dict[str, str] = {
+    "cmaes_pop24": "cmaes_best",
+    "ppo_tuned": "ppo_best",
+    "ddpg_tuned": "ddpg_best",
+    "sac_tiles": "sac_best",
+    "tqc_tuned": "tqc_best",
+    "crossq_nstep3": "crossq_best",
+    **{name: f"ablations/{name}" for name in ("cmaes_tuned", "cmaes_tiles")},
+    **{name: f"ablations/{name}" for name in ("sac_tuned", "sac_repeat2", "sac_nstep3", "sac_sampled")},
+}
+"""Shipped config names of release 0.1 and their names now: each old name loads the same settings, with a
+FutureWarning, until the next release."""
+REMOVED_CONFIGS = ("sac", "tqc", "crossq")
+"""Shipped configs of release 0.1 that restated their dataclass's defaults (these algorithms are not in the paper)."""
+
+
 def names_a_file(config: str) -> bool:
-    """Whether a config name is written as a file (a folder in it, or a YAML suffix) rather than a shipped name."""
-    return os.sep in config or "/" in config or config.endswith((".yaml", ".yml"))
+    """Whether a config name is written as a file (a YAML suffix, or a folder that is not a shipped one such as
+    ``ablations/``) rather than a shipped name."""
+    if config.endswith((".yaml", ".yml")):
+        return True
+    return (os.sep in config or "/" in config) and not _shipped_resource(config).is_file()
+
+
+def _shipped_resource(name: str) -> Any:
+    return importlib.resources.files(TRAIN_PACKAGE).joinpath(
+        "agents", *name.split("/")[:-1], f"{name.split('/')[-1]}.yaml"
+    )
 
 
 def packaged_config(config: str | os.PathLike) -> str | os.PathLike:
     """
-    A config file: ``config`` itself, or for a bare name such as ``ppo_tuned`` that is not a file here, the
-    config of that name shipped in the package (``train/agents/ppo_tuned.yaml``).
+    A config file: ``config`` itself, or for a name such as ``ppo_best`` or ``ablations/sac_tuned`` that is not a
+    file here, the config of that name shipped in the package (``train/agents/ppo_best.yaml``).
     """
     name = os.fspath(config)
     if os.path.exists(name) or names_a_file(name):
@@ -179,15 +205,33 @@ def packaged_config(config: str | os.PathLike) -> str | os.PathLike:
 
 def shipped_config(name: str) -> str:
     """
-    The path of the config ``name`` shipped in the package (``train/agents/NAME.yaml``).
+    The path of the config ``name`` shipped in the package (``train/agents/NAME.yaml``); a name of
+    :data:`RENAMED_CONFIGS` gives its new config, with a FutureWarning.
 
     :raises UserError: no config of that name is shipped
     """
-    resource = importlib.resources.files(TRAIN_PACKAGE).joinpath("agents", f"{name}.yaml")
+    if name in RENAMED_CONFIGS:
+        warnings.warn(
+            f"config '{name}' is now '{RENAMED_CONFIGS[name]}' (the same settings); the old name goes in the next "
+            "release",
+            FutureWarning,
+            stacklevel=2,
+        )
+        name = RENAMED_CONFIGS[name]
+    if name in REMOVED_CONFIGS:
+        raise UserError(
+            f"config '{name}': no longer shipped; it restated {name}'s defaults, which apply when no config is given"
+        )
+    resource = _shipped_resource(name)
     if not resource.is_file():
-        shipped = ", ".join(shipped_names("agents"))
+        shipped = ", ".join(shipped_config_names())
         raise UserError(f"config '{name}': no such file, and no shipped config of that name (shipped: {shipped})")
     return str(resource)
+
+
+def shipped_config_names() -> list[str]:
+    """The names of the shipped agent configs: ``train/agents/NAME.yaml`` and ``train/agents/ablations/NAME.yaml``."""
+    return [*shipped_names("agents"), *(f"ablations/{name}" for name in shipped_names("agents/ablations"))]
 
 
 def load_config(

@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import operator
 import os
 import shutil
 import warnings
@@ -28,13 +27,11 @@ from sb3_worldmodel.agents.folder import (
     CANDIDATES_DIR,
     OBS_WORLD_MODEL,
     Agent,
+    RunFolder,
     candidate_files,
-    check_resume,
-    new_agent_info,
     read_agent_info,
     resolve_world_model,
     train_env_seed,
-    truncate_csv,
 )
 from sb3_worldmodel.agents.normalization import OBS_STATS_FILES, ObservationStats
 from sb3_worldmodel.agents.pixels import wrap_pixels
@@ -194,7 +191,8 @@ def train_sb3(
     if dream is not None and config.action_repeat > 1:
         raise UserError(f"action_repeat {config.action_repeat}: not with dream, whose steps are one frame each")
     torch_device = resolve_device(device)
-    previous = check_resume(out_dir, algo, world_model)
+    folder = RunFolder(out_dir, algo, world_model)
+    previous = folder.previous
     dream_settings = None if dream is None else dream.to_dict()
     if previous and previous.get("dream") != dream_settings:
         raise UserError(
@@ -209,16 +207,15 @@ def train_sb3(
     if previous and previous.get("status") == "done" and done_steps >= config.timesteps:
         print(f"{out_dir}: already trained for {done_steps} timesteps; nothing to do")
         return out_dir
-    info = new_agent_info(algo, out_dir, config, seed, world_model)
-    if previous:
-        info["created"] = previous.get("created", info["created"])
-        info["progress"] = progress
-    info["seeds"]["train_env"] = train_env_seed(seed, done_steps)
-    info["dream"] = dream_settings
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / AGENT_FILE, info)
-    for name in ("episodes.csv", "selection.csv"):
-        truncate_csv(out_dir / name, "timesteps", done_steps)
+    info = folder.start(
+        config,
+        seed,
+        progress if previous else {},
+        logs={"episodes.csv": "timesteps", "selection.csv": "timesteps"},
+        done=done_steps,
+        extra_seeds={"train_env": train_env_seed(seed, done_steps)},
+        dream=dream_settings,
+    )
 
     env = make_training_env(config, world_model, info["seeds"]["train_env"], torch_device, dream)
     try:
@@ -244,9 +241,6 @@ def train_sb3(
                 _load_checkpoint_file(replay, model.load_replay_buffer, "resume with an empty replay buffer")
             if entry.resumed is not None:
                 entry.resumed(model, config)
-            if "fused_adam" not in previous.get("config", {}):  # a run from before the setting: record what it has
-                info["config"]["fused_adam"] = all(o.defaults.get("fused", False) for o in _optimizers(model))
-                write_json(out_dir / AGENT_FILE, info)
         else:
             model = build_model(algo, config, env, pixels, seed, torch_device, str(out_dir / "tb"))
         callbacks = [
@@ -263,18 +257,16 @@ def train_sb3(
     finally:
         env.close()
     save_checkpoint(model, out_dir, config, algo)
-    info = read_agent_info(out_dir)
-    info["status"] = "done"
-    info["progress"]["timesteps"] = int(model.num_timesteps)
     # env steps this agent cost: training plus the model-selection episodes; in a dream, the training steps are
     # dreamt and only the dreams' fresh first frames (this process's) are real
-    eval_frames = int(info["progress"].get("eval_frames", 0))
+    recorded = read_agent_info(out_dir)["progress"]
+    eval_frames = int(recorded.get("eval_frames", 0))
+    progress = {"timesteps": int(model.num_timesteps)}
     if dream is None:
-        info["env_frames"] = int(info["progress"].get("train_frames", model.num_timesteps)) + eval_frames
+        folder.finish(progress, env_frames=int(recorded.get("train_frames", model.num_timesteps)) + eval_frames)
     else:
-        info["dream_steps"] = int(model.num_timesteps)
-        info["env_frames"] = eval_frames + int(env.get_attr("real_frames")[0])
-    write_json(out_dir / AGENT_FILE, info)
+        real = int(env.get_attr("real_frames")[0])
+        folder.finish(progress, env_frames=eval_frames + real, dream_steps=int(model.num_timesteps))
     return out_dir
 
 
@@ -303,12 +295,6 @@ def _check_same_settings(out_dir: Path, previous: dict[str, Any], config: SB3Age
             f"out_dir '{out_dir}': the run there has {key} {old}, not {new}; "
             f"rerun with the same {key} to resume it, or choose another out_dir"
         )
-
-
-def _optimizers(model: Any) -> list[torch.optim.Optimizer]:
-    """The networks' optimizers (PPO: the policy's; the off-policy algorithms: the actor's and the critic's)."""
-    names = model._get_torch_save_params()[0]  # what SB3 itself saves: "policy", "policy.optimizer", ...
-    return [operator.attrgetter(name)(model) for name in names if name.endswith(".optimizer")]
 
 
 def _csv_appender(path: Path, header: list[str]) -> tuple[Any, Any]:

@@ -77,7 +77,7 @@ class PipelineConfig:
     agents: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per algorithm (cmaes, ppo, ddpg), overrides of the paper's settings (the defaults of the config classes in
     sb3_worldmodel.agents, which train/agents/ALGO.yaml document). A ``config`` key names a shipped config
-    (``ppo_tuned``) or a YAML file that the section's other keys override."""
+    (``ppo_best``) or a YAML file that the section's other keys override."""
     baseline_agents: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per algorithm, overrides for Table I's baseline column only (CMA-ES on the untrained world model, PPO and
     DDPG on pixels), over ``agents``."""

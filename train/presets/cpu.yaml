@@ -12,11 +12,11 @@ vae: {epochs: 3, max_frames: 40000, lr: 5.0e-4}  # cpu: 10 epochs of 10M frames 
 mdrnn: {epochs: 20}
 agents:
   cmaes: {generations: 50, popsize: 16, trials: 1, max_episode_steps: 500, eval_every: 10, eval_episodes: 5}
-  # cpu: PPO on [z, h] with `ppo_tuned`'s settings (not the paper's) on a 100,000-step schedule: the paper's
-  # 250,000 steps take about 2 hours on 2 cores, while `ppo_tuned` drove on its best seeds from 100,000
+  # cpu: PPO on [z, h] with `ppo_best`'s settings (not the paper's) on a 100,000-step schedule: the paper's
+  # 250,000 steps take about 2 hours on 2 cores, while `ppo_best` drove on its best seeds from 100,000
   # (docs/results.md). DDPG does not drive in any budget that fits here (one gradient step ~50 ms): it keeps
   # 20,000 steps, with 4 envs and 2 gradient steps per 4 env steps.
-  ppo: {config: ppo_tuned, timesteps: 100000}
+  ppo: {config: ppo_best, timesteps: 100000}
   ddpg: {timesteps: 20000, n_envs: 4, gradient_steps: 2, learning_starts: 1000, eval_every: 10000, eval_episodes: 3}
 baseline_agents:
   # cpu: PPO on pixels keeps the paper's settings at 20,000 steps, with 4 envs and bigger batches than the

@@ -1,7 +1,7 @@
 # solve: aimed at CarRacing's "solved" line (900 over 100 episodes) within 2 million env frames (collection,
 # CMA-ES training episodes and model selection; the final evaluations excluded). Experiments 2 and 3: a small
 # WM1 from short random rollouts, its CMA-ES controller, then WM2 trained mostly on that controller's
-# full-length rollouts and a second CMA-ES controller on it with `cmaes_pop24`'s settings: 24 candidates a
+# full-length rollouts and a second CMA-ES controller on it with `cmaes_best`'s settings: 24 candidates a
 # generation, each scored on 2 tracks with training episodes that end after 100 steps without a new tile and a
 # charge for each tile left behind. The env-frame budget, not the time, sets its size: 1.59 million frames in
 # its run (docs/results.md has the measured frames and wall time). More cores shorten it up to 12 CMA-ES workers
@@ -19,7 +19,7 @@ agents:
   cmaes: {generations: 25, popsize: 16, trials: 1, max_episode_steps: 500, eval_every: 5, eval_episodes: 4,
           batch_episodes: 4}
 wm2_agents:
-  # cmaes_pop24, 4 episodes per lock-step batch instead of its 8 (more batches keep 12 workers busy; the returns
+  # cmaes_best, 4 episodes per lock-step batch instead of its 8 (more batches keep 12 workers busy; the returns
   # depend on the batch size, so it stays as the preset's run measured it)
-  cmaes: {config: cmaes_pop24, batch_episodes: 4}
+  cmaes: {config: cmaes_best, batch_episodes: 4}
 eval_episodes: 100

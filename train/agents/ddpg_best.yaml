@@ -1,7 +1,7 @@
-# DDPG on [z, h] with the settings that made SAC drive on 2 CPU cores (`sb3-wm train ddpg --config ddpg_tuned`):
+# DDPG on [z, h] with the settings that made SAC drive on 2 CPU cores (`sb3-wm train ddpg --config ddpg_best`):
 # RL Baselines3 Zoo's rates and frame skip, 3-step returns, and the training-only charges for stopping and for
 # skipped tiles. The algorithm stays DDPG (one critic, a deterministic actor, Ornstein-Uhlenbeck exploration);
-# not in the paper, whose settings are ddpg.yaml. results/ holds what it measured.
+# not in the paper, whose settings are ddpg.yaml. results/ holds what it scored.
 algo: ddpg
 
 timesteps: 150000          # decisions: 300,000 frames with action_repeat 2

@@ -1,6 +1,7 @@
-# PPO on [z, h] with settings that suit SB3 rather than the paper's (`sb3-wm train ppo --config ppo_tuned`).
-# Starting point: RL Baselines3 Zoo's CarRacing PPO (gSDE, long rollouts, 10 epochs, linear learning rate),
-# on 8 envs. Every lever below is a documented setting of PPOConfig; docs/experiments/ppo.md lists what each one measured.
+# PPO on [z, h] with settings that suit SB3 rather than the paper's (`sb3-wm train ppo --config ppo_best`),
+# from RL Baselines3 Zoo's CarRacing PPO (gSDE, long rollouts, 10 epochs, linear learning rate) on 8 envs. Not in
+# the paper, whose settings are ppo.yaml; results/ holds what it scored and docs/experiments/ppo.md how each
+# setting was chosen.
 algo: ppo
 
 timesteps: 300000          # the learning rate falls linearly to 0 here

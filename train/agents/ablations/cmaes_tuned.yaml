@@ -1,6 +1,6 @@
-# CMA-ES settings that drive on a WM2 within about 1 million env frames (`sb3-wm train cmaes --config cmaes_tuned`):
-# the paper's population of 16, each candidate scored on 2 tracks, full-length training episodes that end
-# after 100 steps without a new tile. docs/results.md lists what seeds 0, 1 and 2 scored on a WM2.
+# Ablation of cmaes_best (`--config ablations/cmaes_tuned`): CMA-ES with the paper's population of 16, each
+# candidate scored on 2 tracks, full-length training episodes that end after 100 steps without a new tile; no
+# charge for skipped tiles. docs/experiments/cmaes-wm2.md gives what it measured.
 algo: cmaes
 
 generations: 40

@@ -1,7 +1,7 @@
-# SAC on [z, h] with sac_tuned's settings, each action held for 2 frames (`sb3-wm train sac --config sac_repeat2`):
-# RL Baselines3 Zoo's frame skip for CarRacing. Not in the paper; docs/results.md gives what it measured.
+# Ablation of sac_best (`--config ablations/sac_repeat2`): sac_tuned with each action held for 2 frames (RL
+# Baselines3 Zoo's frame skip for CarRacing). docs/experiments/sac.md gives what it measured.
 algo: sac
-base: sac_tuned            # every other setting as there
+base: sac_tuned.yaml       # every other setting as there
 
 timesteps: 100000          # decisions (SB3's steps): 200,000 frames
 action_repeat: 2           # part of the agent: selection, evaluate, play and collect repeat too
