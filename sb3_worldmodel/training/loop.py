@@ -9,6 +9,7 @@ its checkpoints are written (:attr:`EpochLoop.save_best`, :attr:`EpochLoop.save_
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import os
@@ -75,6 +76,40 @@ class TrainResult:
     """Per-epoch losses and speed."""
     skipped_files: int = 0
     """Unreadable rollout files left out."""
+
+
+def train_result(files: TrainingFiles, progress: Progress, skipped_files: int) -> TrainResult:
+    """The :class:`TrainResult` of a finished run."""
+    return TrainResult(
+        str(files.best),
+        str(files.last),
+        progress.done,
+        progress.best_epoch,
+        progress.best_loss,
+        progress.history,
+        skipped_files,
+    )
+
+
+def run_provenance(config: Any, device: torch.device, train: int, val: int, **extra: Any) -> dict[str, Any]:
+    """What a checkpoint records of the run that wrote it: its data, rollouts, settings and torch."""
+    return {
+        **extra,
+        "data": [str(Path(d).resolve()) for d in config.data],
+        "rollouts": {"train": train, "val": val},
+        "train_config": dataclasses.asdict(config),
+        "device": str(device),
+        "torch": str(torch.__version__),
+        "torch_threads": torch.get_num_threads(),  # the weights are bit-reproducible for a seed at equal threads
+    }
+
+
+def empty_validation(val_fraction: float, val_rollouts: int, skipped: str) -> str:
+    """The error of a run whose validation rollouts were all skipped."""
+    return (
+        f"val_fraction {val_fraction}: the validation split is empty, all {val_rollouts} validation "
+        f"rollout(s) were skipped ({skipped}); add rollouts or use val_fraction 0"
+    )
 
 
 def check_finite(

@@ -33,7 +33,16 @@ from sb3_worldmodel.models.mdrnn import MDRNN, MDRNNLoss, mdrnn_loss
 from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor, load_vae
 from sb3_worldmodel.models.world_model import WorldModel, WorldModelConfig
 from sb3_worldmodel.training.configs import MDRNNTrainConfig
-from sb3_worldmodel.training.loop import EpochLoop, Progress, TrainingFiles, TrainResult, restore_training
+from sb3_worldmodel.training.loop import (
+    EpochLoop,
+    Progress,
+    TrainingFiles,
+    TrainResult,
+    empty_validation,
+    restore_training,
+    run_provenance,
+    train_result,
+)
 
 
 def latent_cache_dir(data_dir: str | os.PathLike, vae_sha256: str, cache_root: str | os.PathLike | None = None) -> Path:
@@ -204,13 +213,8 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
     roots = cache_roots(list(config.data), config.cache_dir, config.out)
     skip_log = SkipLog()
     refs, preprocessing = open_rollout_dirs(config.data, skip_log)
-    vae, vae_content = load_vae(config.vae, device)
     preprocessing_dict = dataclasses.asdict(preprocessing)
-    if vae_content["preprocessing"] != preprocessing_dict:
-        raise UserError(
-            f"vae '{config.vae}': trained on frames preprocessed as {vae_content['preprocessing']}, "
-            f"the data folders hold {preprocessing_dict}"
-        )
+    vae, vae_content = _load_matching_vae(config.vae, preprocessing_dict, device)
     vae_sha = file_sha256(config.vae)
     train_refs, val_refs = split_rollouts(refs, config.val_fraction, config.seed)
     files = TrainingFiles.beside(config.out)
@@ -229,6 +233,58 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
         )
     )
     world_model.vae.load_state_dict(vae.state_dict())
+    loop = _epoch_loop(model, optimizer, world_model, config, files, vae_sha, preprocessing_dict, device)
+    progress = _resume(files, config, vae_sha, model, optimizer, loop, device)
+    train_set, val_set = _sequence_datasets(train_series, val_series, config, skip_log)
+    vae_record = {
+        "path": str(Path(config.vae).resolve()),
+        "sha256": vae_sha,
+        "provenance": vae_content.get("provenance", {}),
+    }
+    provenance = run_provenance(config, device, len(train_series), len(val_series), trained=True, vae=vae_record)
+
+    def no_data() -> str:
+        return f"data: no readable training sequences ({skip_log.summary() or 'too short'})"
+
+    def no_val() -> str:
+        return empty_validation(config.val_fraction, len(val_refs), skip_log.summary())
+
+    has_val = bool(val_refs)
+    if val_series and val_set.num_sequences() == 0:
+        warnings.warn(
+            f"seq_len {config.seq_len}: every validation rollout is shorter; the best epoch is chosen by training "
+            "loss (use a smaller seq_len, or val_fraction 0)",
+            stacklevel=2,
+        )
+        has_val = False
+    progress = loop.run(train_set, val_set, has_val, config.epochs, progress, provenance, no_data, no_val)
+    if skip_log.summary():
+        loop.say(f"train-mdrnn: {skip_log.summary()}")
+    return train_result(files, progress, len(skip_log))
+
+
+def _load_matching_vae(path: str, preprocessing: dict[str, Any], device: torch.device) -> tuple[Any, dict[str, Any]]:
+    """The VAE of ``path`` and its checkpoint content; it must have been trained on frames preprocessed so."""
+    vae, content = load_vae(path, device)
+    if content["preprocessing"] != preprocessing:
+        raise UserError(
+            f"vae '{path}': trained on frames preprocessed as {content['preprocessing']}, "
+            f"the data folders hold {preprocessing}"
+        )
+    return vae, content
+
+
+def _epoch_loop(
+    model: MDRNN,
+    optimizer: torch.optim.Optimizer,
+    world_model: WorldModel,
+    config: MDRNNTrainConfig,
+    files: TrainingFiles,
+    vae_sha: str,
+    preprocessing: dict[str, Any],
+    device: torch.device,
+) -> EpochLoop:
+    """The MDN-RNN's epochs: its losses on a batch of sequences; the best epoch saved as a whole world model."""
 
     def save_best(provenance: dict[str, Any]) -> None:
         world_model.mdrnn.load_state_dict(model.state_dict())
@@ -239,13 +295,13 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
             "config": _mdrnn_config(model),
             "state_dict": model.state_dict(),
             "vae_sha256": vae_sha,
-            "preprocessing": preprocessing_dict,
+            "preprocessing": preprocessing,
             "provenance": provenance,
             "training": training,
         }
         save_checkpoint(files.last, "mdrnn", payload)
 
-    loop = EpochLoop(
+    return EpochLoop(
         name="mdrnn",
         model=model,
         optimizer=optimizer,
@@ -264,21 +320,37 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
         progress=config.progress,
         tensorboard=config.tensorboard,
     )
-    progress = Progress()
-    if files.last.exists():
-        content = load_checkpoint(files.last, "mdrnn", device)
-        if content.get("vae_sha256") != vae_sha:
-            loop.say(f"train-mdrnn: the VAE changed since {files.last} was written; training from scratch")
-        elif content.get("config") != _mdrnn_config(model):
-            raise UserError(
-                f"out '{config.out}': its run ({files.last}) has sizes {content.get('config')}, these settings "
-                f"give {_mdrnn_config(model)}; choose another out or delete {files.last}"
-            )
-        else:
-            progress = restore_training(
-                content, model, optimizer, config.lr, config.epochs, f"train-mdrnn: {files.last}", loop.say
-            )
 
+
+def _resume(
+    files: TrainingFiles,
+    config: MDRNNTrainConfig,
+    vae_sha: str,
+    model: MDRNN,
+    optimizer: torch.optim.Optimizer,
+    loop: EpochLoop,
+    device: torch.device,
+) -> Progress:
+    """The progress of the run in ``<out>.last.pt`` restored into ``model`` and ``optimizer`` (none: a new run, or
+    a VAE changed since)."""
+    if not files.last.exists():
+        return Progress()
+    content = load_checkpoint(files.last, "mdrnn", device)
+    if content.get("vae_sha256") != vae_sha:
+        loop.say(f"train-mdrnn: the VAE changed since {files.last} was written; training from scratch")
+        return Progress()
+    if content.get("config") != _mdrnn_config(model):
+        raise UserError(
+            f"out '{config.out}': its run ({files.last}) has sizes {content.get('config')}, these settings "
+            f"give {_mdrnn_config(model)}; choose another out or delete {files.last}"
+        )
+    return restore_training(content, model, optimizer, config.lr, config.epochs, f"train-mdrnn: {files.last}", loop.say)
+
+
+def _sequence_datasets(
+    train_series: list[RolloutRef], val_series: list[RolloutRef], config: MDRNNTrainConfig, skip_log: SkipLog
+) -> tuple[SequenceDataset, SequenceDataset]:
+    """The shuffled training sequences and the validation sequences, in batches."""
     train_set = SequenceDataset(
         train_series,
         config.seq_len,
@@ -303,50 +375,7 @@ def train_mdrnn(config: MDRNNTrainConfig) -> TrainResult:
             f"seq_len {config.seq_len}: no training rollout has that many steps "
             f"(longest: {max((r.length for r in train_series), default=0)}); use a smaller seq_len"
         )
-    provenance = {
-        "trained": True,
-        "data": [str(Path(d).resolve()) for d in config.data],
-        "vae": {
-            "path": str(Path(config.vae).resolve()),
-            "sha256": vae_sha,
-            "provenance": vae_content.get("provenance", {}),
-        },
-        "rollouts": {"train": len(train_series), "val": len(val_series)},
-        "train_config": dataclasses.asdict(config),
-        "device": str(device),
-        "torch": str(torch.__version__),
-        "torch_threads": torch.get_num_threads(),  # the weights are bit-reproducible for a seed at equal threads
-    }
-
-    def no_data() -> str:
-        return f"data: no readable training sequences ({skip_log.summary() or 'too short'})"
-
-    def no_val() -> str:
-        return (
-            f"val_fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
-            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use val_fraction 0"
-        )
-
-    has_val = bool(val_refs)
-    if val_series and val_set.num_sequences() == 0:
-        warnings.warn(
-            f"seq_len {config.seq_len}: every validation rollout is shorter; the best epoch is chosen by training "
-            "loss (use a smaller seq_len, or val_fraction 0)",
-            stacklevel=2,
-        )
-        has_val = False
-    progress = loop.run(train_set, val_set, has_val, config.epochs, progress, provenance, no_data, no_val)
-    if skip_log.summary():
-        loop.say(f"train-mdrnn: {skip_log.summary()}")
-    return TrainResult(
-        str(files.best),
-        str(files.last),
-        progress.done,
-        progress.best_epoch,
-        progress.best_loss,
-        progress.history,
-        len(skip_log),
-    )
+    return train_set, val_set
 
 
 def _action_dim(series: list[RolloutRef]) -> int:

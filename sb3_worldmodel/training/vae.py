@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,7 +17,16 @@ from sb3_worldmodel.models.checkpoint import save_checkpoint
 from sb3_worldmodel.models.device import resolve_device
 from sb3_worldmodel.models.vae import ConvVAE, frames_to_tensor, load_vae, vae_loss
 from sb3_worldmodel.training.configs import VAETrainConfig
-from sb3_worldmodel.training.loop import EpochLoop, Progress, TrainingFiles, TrainResult, restore_training
+from sb3_worldmodel.training.loop import (
+    EpochLoop,
+    Progress,
+    TrainingFiles,
+    TrainResult,
+    empty_validation,
+    restore_training,
+    run_provenance,
+    train_result,
+)
 
 
 def save_reconstruction_grid(
@@ -94,6 +102,35 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
     torch.manual_seed(config.seed)
     model = ConvVAE(config.z_size).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    loop = _epoch_loop(model, optimizer, config, files, preprocessing_dict, device)
+    progress = _resume(files, config, preprocessing_dict, model, optimizer, loop, device)
+    train_set, val_set = _frame_datasets(train_refs, val_refs, config, skip_log)
+    preview = _preview_frames(val_refs or train_refs) if progress.done < config.epochs else None
+    if preview is not None:
+        loop.after_epoch = _grid_writer(model, preview, files, device)
+    provenance = run_provenance(config, device, len(train_refs), len(val_refs))
+
+    def no_data() -> str:
+        return f"data: no readable training frames ({skip_log.summary() or 'empty rollouts'})"
+
+    def no_val() -> str:
+        return empty_validation(config.val_fraction, len(val_refs), skip_log.summary())
+
+    progress = loop.run(train_set, val_set, bool(val_refs), config.epochs, progress, provenance, no_data, no_val)
+    if skip_log.summary():
+        loop.say(f"train-vae: {skip_log.summary()}")
+    return train_result(files, progress, len(skip_log))
+
+
+def _epoch_loop(
+    model: ConvVAE,
+    optimizer: torch.optim.Optimizer,
+    config: VAETrainConfig,
+    files: TrainingFiles,
+    preprocessing: dict[str, Any],
+    device: torch.device,
+) -> EpochLoop:
+    """The VAE's epochs: its losses on a batch of frames, and its two checkpoints."""
 
     def losses(frames: np.ndarray, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
         x = frames_to_tensor(frames, device)
@@ -102,13 +139,13 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
         return vae_loss(recon, x, mu, logvar, config.kl_tolerance)
 
     def save_best(provenance: dict[str, Any]) -> None:
-        save_checkpoint(files.best, "vae", _vae_payload(model, preprocessing_dict, provenance))
+        save_checkpoint(files.best, "vae", _vae_payload(model, preprocessing, provenance))
 
     def save_last(provenance: dict[str, Any], training: dict[str, Any]) -> None:
-        payload = _vae_payload(model, preprocessing_dict, provenance)
+        payload = _vae_payload(model, preprocessing, provenance)
         save_checkpoint(files.last, "vae", {**payload, "training": training})
 
-    loop = EpochLoop(
+    return EpochLoop(
         name="vae",
         model=model,
         optimizer=optimizer,
@@ -125,19 +162,34 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
         progress=config.progress,
         tensorboard=config.tensorboard,
     )
-    progress = Progress()
-    if files.last.exists():
-        _, content = load_vae(files.last, device)
-        if content["config"]["z_size"] != config.z_size or content["preprocessing"] != preprocessing_dict:
-            raise UserError(
-                f"out '{config.out}': its run ({files.last}) has z_size {content['config']['z_size']} and "
-                f"preprocessing {content['preprocessing']}, the data/settings give {config.z_size} and "
-                f"{preprocessing_dict}; choose another out or delete {files.last}"
-            )
-        progress = restore_training(
-            content, model, optimizer, config.lr, config.epochs, f"train-vae: {files.last}", loop.say
-        )
 
+
+def _resume(
+    files: TrainingFiles,
+    config: VAETrainConfig,
+    preprocessing: dict[str, Any],
+    model: ConvVAE,
+    optimizer: torch.optim.Optimizer,
+    loop: EpochLoop,
+    device: torch.device,
+) -> Progress:
+    """The progress of the run in ``<out>.last.pt`` restored into ``model`` and ``optimizer`` (none: a new run)."""
+    if not files.last.exists():
+        return Progress()
+    _, content = load_vae(files.last, device)
+    if content["config"]["z_size"] != config.z_size or content["preprocessing"] != preprocessing:
+        raise UserError(
+            f"out '{config.out}': its run ({files.last}) has z_size {content['config']['z_size']} and "
+            f"preprocessing {content['preprocessing']}, the data/settings give {config.z_size} and "
+            f"{preprocessing}; choose another out or delete {files.last}"
+        )
+    return restore_training(content, model, optimizer, config.lr, config.epochs, f"train-vae: {files.last}", loop.say)
+
+
+def _frame_datasets(
+    train_refs: list, val_refs: list, config: VAETrainConfig, skip_log: SkipLog
+) -> tuple[FrameDataset, FrameDataset]:
+    """The shuffled training frames and the validation frames, in batches."""
     train_set = FrameDataset(
         train_refs,
         config.batch_size,
@@ -155,49 +207,22 @@ def train_vae(config: VAETrainConfig) -> TrainResult:
         max_frames=config.max_val_frames,
         skip_log=skip_log,
     )
-    preview = _preview_frames(val_refs or train_refs) if progress.done < config.epochs else None
-    if preview is not None:
+    return train_set, val_set
 
-        @torch.no_grad()
-        def write_grid(epoch: int) -> None:
-            model.eval()
-            recon = model.decode(model.encode(frames_to_tensor(preview, device))[0])
-            recon = (recon.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
-            save_reconstruction_grid(
-                files.sibling(".recon.png"),
-                preview,
-                recon,
-                f"epoch {epoch}: validation frames (top) and VAE reconstructions",
-            )
 
-        loop.after_epoch = write_grid
-    provenance = {
-        "data": [str(Path(d).resolve()) for d in config.data],
-        "rollouts": {"train": len(train_refs), "val": len(val_refs)},
-        "train_config": dataclasses.asdict(config),
-        "device": str(device),
-        "torch": str(torch.__version__),
-        "torch_threads": torch.get_num_threads(),  # the weights are bit-reproducible for a seed at equal threads
-    }
+def _grid_writer(model: ConvVAE, preview: np.ndarray, files: TrainingFiles, device: torch.device):
+    """After each epoch: ``<out>.recon.png``, the preview frames above their reconstructions."""
 
-    def no_data() -> str:
-        return f"data: no readable training frames ({skip_log.summary() or 'empty rollouts'})"
-
-    def no_val() -> str:
-        return (
-            f"val_fraction {config.val_fraction}: the validation split is empty, all {len(val_refs)} validation "
-            f"rollout(s) were skipped ({skip_log.summary()}); add rollouts or use val_fraction 0"
+    @torch.no_grad()
+    def write_grid(epoch: int) -> None:
+        model.eval()
+        recon = model.decode(model.encode(frames_to_tensor(preview, device))[0])
+        recon = (recon.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+        save_reconstruction_grid(
+            files.sibling(".recon.png"),
+            preview,
+            recon,
+            f"epoch {epoch}: validation frames (top) and VAE reconstructions",
         )
 
-    progress = loop.run(train_set, val_set, bool(val_refs), config.epochs, progress, provenance, no_data, no_val)
-    if skip_log.summary():
-        loop.say(f"train-vae: {skip_log.summary()}")
-    return TrainResult(
-        str(files.best),
-        str(files.last),
-        progress.done,
-        progress.best_epoch,
-        progress.best_loss,
-        progress.history,
-        len(skip_log),
-    )
+    return write_grid
