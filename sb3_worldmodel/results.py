@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from sb3_worldmodel.errors import UserError
-from sb3_worldmodel.files import atomic_write
+from sb3_worldmodel.files import atomic_write, read_yaml
 from sb3_worldmodel.stats import Interval, ScoreSummary, performance_profiles
 from sb3_worldmodel.study import read_study
 
@@ -30,6 +30,8 @@ PAPER_TABLE1 = {  # "World Models for Deep Reinforcement Learning", Table I: mea
 }
 TABLE1_ROWS = {"cmaes": "CMA-ES", "ddpg": "DDPG", "ppo": "PPO"}
 PAGES = ("docs/results.md", "README.md")
+COSTS_FILE = "table1-costs.yaml"
+"""Beside the result files: the measured time one run of each Table I cell not yet run takes (hours, basis)."""
 
 
 def load_studies(results_dir: str | os.PathLike) -> list[tuple[Path, dict[str, Any]]]:
@@ -122,9 +124,13 @@ def shipped_table(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) ->
     return "\n".join(lines)
 
 
-def table1(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
+def table1(
+    studies: list[tuple[Path, dict[str, Any]]], page_dir: Path, costs: dict[str, dict[str, Any]] | None = None
+) -> str:
     """The paper's Table I beside the studies that fill its cells (``sb3-wm study --table1 COLUMN``): each cell the
-    mean over runs with its interval and n, the worst track; "not run" where no study fills it."""
+    mean over runs with its interval and n, the worst track; "not run" where no study fills it, with the hours one
+    run takes where ``costs`` (:data:`COSTS_FILE`) has them."""
+    costs = costs or {}
     cells: dict[tuple[str, str], tuple[Path, dict[str, Any]]] = {}
     for path, study in studies:
         column = study.get("table1_column")
@@ -137,7 +143,8 @@ def table1(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
         for column, theirs in paper.items():
             found = cells.get((algo, column))
             if found is None:
-                ours = "not run"
+                cost = costs.get(algo, {}).get(column)
+                ours = "not run" if cost is None else f"not run (one run: {cost['hours']} h here)"
             else:
                 path, study = found
                 summary = ScoreSummary.from_dict(study["summary"])
@@ -148,6 +155,24 @@ def table1(studies: list[tuple[Path, dict[str, Any]]], page_dir: Path) -> str:
             row += [ours, theirs]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
+
+
+def read_costs(results_dir: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """:data:`COSTS_FILE` of ``results_dir``: algo -> column -> {hours, basis} (empty when there is none).
+
+    :raises UserError: an unreadable file, or an entry without its hours and basis
+    """
+    path = Path(results_dir) / COSTS_FILE
+    if not path.is_file():
+        return {}
+    costs = read_yaml(path)
+    for algo, columns in costs.items():
+        for column, cost in (columns or {}).items():
+            if algo not in PAPER_TABLE1 or column not in PAPER_TABLE1[algo]:
+                raise UserError(f"'{path}': {algo} {column} is not a cell of Table I")
+            if not isinstance(cost, dict) or not {"hours", "basis"} <= set(cost):
+                raise UserError(f"'{path}': {algo} {column} needs hours and basis")
+    return costs
 
 
 def replace_block(text: str, name: str, content: str) -> str:
@@ -183,7 +208,7 @@ def write_results_page(
         raise UserError(f"results page '{doc}': no generated block (a line <!-- results:NAME --> and its end)")
     new = replace_block(text, STUDIES_BLOCK, studies_table(studies, doc.parent))
     new = replace_block(new, SHIPPED_BLOCK, shipped_table(studies, doc.parent))
-    new = replace_block(new, TABLE1_BLOCK, table1(studies, doc.parent))
+    new = replace_block(new, TABLE1_BLOCK, table1(studies, doc.parent, read_costs(results_dir)))
     changed = new != text
     if check:
         return changed

@@ -237,6 +237,14 @@ def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
     assert "n = 3" in rows["| CMA-ES"][4] and rows["| CMA-ES"][5].startswith("825 ± 150")
     assert rows["| CMA-ES"][:4] == ["not run", "-46 ± 13", "not run", "632 ± 184"]
     assert rows["| PPO"][::2] == ["not run"] * 3 and rows["| DDPG"][::2] == ["not run"] * 3
+    # a cell not run shows what one run of it takes, from the costs file beside the results
+    (results / "table1-costs.yaml").write_text("ddpg:\n  WM1: {hours: 7 to 17, basis: measured rates}\n")
+    write_results_page(results, doc, figure=None)
+    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in doc.read_text().splitlines() if line[:2] == "| "}
+    assert rows["| DDPG"][2] == "not run (one run: 7 to 17 h here)" and rows["| DDPG"][0] == "not run"
+    (results / "table1-costs.yaml").write_text("ddpg:\n  WM3: {hours: 1, basis: x}\n")
+    with pytest.raises(UserError, match="ddpg WM3 is not a cell of Table I"):
+        write_results_page(results, doc, figure=None)
     with pytest.raises(UserError, match="table1_column: 'WM3'"):
         StudyConfig(**{**study[0].__dict__, "table1_column": "WM3"})
 
