@@ -476,7 +476,7 @@ def bench_train(
     SB3 training speed on [z, h] against the env plus world model alone, at equal n_envs (raw-frame envs in a
     SubprocVecEnv, one batched VecWorldModel encode per step, as ``sb3-wm train`` runs them): PPO's training
     steps/s with the paper's and the tuned settings (collection and updates over about ``timesteps`` steps;
-    model selection left out), and the off-policy algorithms' ms per gradient step at batch 256.
+    model selection left out), and the off-policy algorithms' ms per gradient step at batch 32 and 256.
     """
     import dataclasses
 
@@ -521,28 +521,59 @@ def bench_train(
                 report.add(section, label, rate, "steps/s", f"{rate / env_rate:.0%} of the env + world model")
         finally:
             env.close()
-        section = "Off-policy gradient steps on [z, h] (batch 256, 1 env)"
         env = make_training_env(load_config("ppo", None, n_envs=1, vec_env="dummy"), wm_path, 0)
         try:
-            count = 5 if quick else gradient_steps
-            filled = 30 if quick else 300
-            for label, algo, settings in (
-                ("DDPG", "ddpg", {}),
-                ("DDPG, fused_adam false", "ddpg", {"fused_adam": False}),
-                ("SAC", "sac", {}),
-                ("TQC", "tqc", {}),
-                ("CrossQ (critics 1024, 1024)", "crossq", {}),
-                ("CrossQ, qf_arch [256, 256] (SAC's critics)", "crossq", {"qf_arch": [256, 256]}),
-            ):
-                config = load_config(algo, settings, n_envs=1, vec_env="dummy", batch_size=256, learning_starts=filled)
-                model = build_model(algo, dataclasses.replace(config, buffer_size=2_000), env, False, 0, "cpu", None)
-                model.learn(filled)  # random actions into the buffer; learning starts after them
-                start = time.perf_counter()
-                model.train(gradient_steps=count, batch_size=256)
-                ms = 1000 * (time.perf_counter() - start) / count
-                report.add(section, label, ms, "ms / gradient step", f"{1000 / ms:.0f} gradient steps/s")
+            for batch in OFF_POLICY_BATCHES:
+                _bench_gradient_steps(report, env, batch, 5 if quick else gradient_steps, 30 if quick else 300)
         finally:
             env.close()
+
+
+OFF_POLICY_BATCHES = (32, 256)
+"""The minibatches of the off-policy gradient-step timings: the paper's DDPG (32) and SB3's default (256)."""
+
+
+def _bench_gradient_steps(report: BenchReport, env, batch: int, count: int, filled: int) -> None:
+    """
+    ms per gradient step of each off-policy algorithm at minibatch ``batch`` on [z, h], with the levers that leave
+    the algorithm as it is (fused Adam, torch threads, the critic's size), and the replay sample's share of a step.
+    """
+    import dataclasses
+
+    import torch
+
+    from sb3_worldmodel.agents.registry import load_config
+    from sb3_worldmodel.agents.sb3 import build_model
+
+    section = f"Off-policy gradient steps on [z, h] (batch {batch}, 1 env, torch threads {torch.get_num_threads()})"
+    threads = torch.get_num_threads()
+    for label, algo, settings, use_threads in (
+        ("DDPG, the paper's networks", "ddpg", {}, threads),
+        ("DDPG, the paper's networks, fused_adam false", "ddpg", {"fused_adam": False}, threads),
+        ("DDPG, the paper's networks, 1 torch thread", "ddpg", {}, 1),
+        ("DDPG, ddpg_best's networks (critic 256, 256)", "ddpg", "ddpg_best", threads),
+        ("SAC", "sac", {}, threads),
+        ("TQC", "tqc", {}, threads),
+        ("CrossQ (critics 1024, 1024)", "crossq", {}, threads),
+        ("CrossQ, qf_arch [256, 256] (SAC's critics)", "crossq", {"qf_arch": [256, 256]}, threads),
+    ):
+        config = load_config(algo, settings, n_envs=1, vec_env="dummy", batch_size=batch, learning_starts=filled)
+        config = dataclasses.replace(config, buffer_size=2_000)
+        model = build_model(algo, config, env, False, 0, "cpu", None)
+        model.learn(filled)  # random actions into the buffer; learning starts after them
+        torch.set_num_threads(use_threads)
+        try:
+            start = time.perf_counter()
+            model.train(gradient_steps=count, batch_size=batch)
+            ms = 1000 * (time.perf_counter() - start) / count
+            start = time.perf_counter()
+            for _ in range(count):
+                model.replay_buffer.sample(batch)
+            sample_ms = 1000 * (time.perf_counter() - start) / count
+        finally:
+            torch.set_num_threads(threads)
+        note = f"{1000 / ms:.0f} gradient steps/s; replay sample {sample_ms / ms:.0%} of it"
+        report.add(section, label, ms, "ms / gradient step", note)
 
 
 def bench_cmaes(

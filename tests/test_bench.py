@@ -40,15 +40,23 @@ def test_bench_train_section_reports_ppo_against_the_env_and_gradient_step_costs
         "PPO, the paper's settings",
         "PPO, the paper's settings, fused_adam false",
         "PPO, ppo_best",
-        "DDPG",
-        "DDPG, fused_adam false",
-        "SAC",
-        "TQC",
-        "CrossQ (critics 1024, 1024)",
-        "CrossQ, qf_arch [256, 256] (SAC's critics)",
+        *[
+            "DDPG, the paper's networks",
+            "DDPG, the paper's networks, fused_adam false",
+            "DDPG, the paper's networks, 1 torch thread",
+            "DDPG, ddpg_best's networks (critic 256, 256)",
+            "SAC",
+            "TQC",
+            "CrossQ (critics 1024, 1024)",
+            "CrossQ, qf_arch [256, 256] (SAC's critics)",
+        ]
+        * 2,  # at batch 32, then 256
     ]
     assert all(row.value > 0 for row in report.rows)
     assert "of the env + world model" in report.rows[1].note
+    sections = [row.section for row in report.rows if row.unit == "ms / gradient step"]
+    assert [section.split("(")[1].split(",")[0] for section in sections] == ["batch 32"] * 8 + ["batch 256"] * 8
+    assert all("replay sample" in row.note for row in report.rows if row.unit == "ms / gradient step")
 
 
 def test_bench_cmaes_section_compares_lockstep_batches_with_one_at_a_time():
