@@ -71,9 +71,18 @@ def test_save_load(tmp_path):
 
 def test_sb3_evaluate_policy_works_on_controller(wm_path):
     env = DummyVecEnv([lambda: Monitor(WorldModelObsWrapper(make_raw_env(max_episode_steps=20), wm_path))])
-    controller = LinearController.from_params(np.zeros(867))
+    controller = LinearController.from_params(np.random.default_rng(0).normal(0, 0.1, 867))
+    env.seed(5)
     mean, _ = evaluate_policy(controller, env, n_eval_episodes=1)
-    assert np.isfinite(mean)
+    # SB3's evaluation of the controller is the episode this package plays on that seed
+    alone = WorldModelObsWrapper(make_raw_env(max_episode_steps=20), wm_path)
+    obs, _ = alone.reset(seed=5)
+    total, done = 0.0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = alone.step(controller.predict(obs)[0])
+        total, done = total + float(reward), terminated or truncated
+    alone.close()
+    assert mean == pytest.approx(total, abs=1e-4) and mean != 0.0
 
 
 def test_generation_seeds_are_deterministic_and_in_the_training_range():

@@ -79,7 +79,10 @@ def test_gmm_nll_stays_finite_far_from_the_mixture():
     mus, sigmas = torch.zeros(1, 5, 32), torch.full((1, 5, 32), 1e-2)
     log_pi = torch.log_softmax(torch.zeros(1, 5), dim=-1)
     nll = gmm_nll(torch.full((1, 32), 50.0), mus, sigmas, log_pi)
-    assert torch.isfinite(nll)
+    # every component gives the same log-density, -0.5 (50 / 0.01)^2 - log 0.01 - 0.5 log 2 pi per dimension, which
+    # underflows to 0 as a density: the NLL in log space is that sum, not inf
+    per_dimension = -0.5 * (50.0 / 1e-2) ** 2 - np.log(1e-2) - 0.5 * np.log(2 * np.pi)
+    assert torch.isfinite(nll) and nll.item() == pytest.approx(-32 * per_dimension, rel=1e-6)
 
 
 def test_mdrnn_loss_combines_weighted_terms():

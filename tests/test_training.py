@@ -69,6 +69,37 @@ def test_train_vae_writes_checkpoint_logs_and_grid(data_dir, vae_path):
     assert any(vae_path.with_name("vae.tb").iterdir())
 
 
+def test_the_vae_and_the_mdrnn_learn_their_training_data(data_dir, tmp_path):
+    """Three epochs on the fixture's frames and sequences: each one's training loss falls from its first epoch."""
+    vae = train_vae(
+        VAETrainConfig(
+            data=[str(data_dir)],
+            out=str(tmp_path / "v.pt"),
+            epochs=3,
+            lr=1e-3,
+            batch_size=25,
+            progress=False,
+            tensorboard=False,
+        )
+    )
+    losses = [row["train_loss"] for row in vae.history]
+    assert losses[-1] < 0.9 * losses[0], losses
+    mdrnn = train_mdrnn(
+        MDRNNTrainConfig(
+            data=[str(data_dir)],
+            vae=vae.checkpoint,
+            out=str(tmp_path / "w.pt"),
+            epochs=3,
+            seq_len=16,
+            batch_size=4,
+            progress=False,
+            tensorboard=False,
+        )
+    )
+    losses = [row["train_loss"] for row in mdrnn.history]
+    assert losses[-1] < losses[0], losses
+
+
 def test_train_vae_resumes(vae_path, data_dir):
     config = VAETrainConfig(data=[str(data_dir)], out=str(vae_path), epochs=1, progress=False, tensorboard=False)
     again = train_vae(config)  # all epochs done: nothing to train

@@ -83,10 +83,17 @@ def test_subproc_vec_env_runs(wm_path):
         assert obs.shape == (2, 288)
         for _ in range(50):
             obs, rewards, dones, infos = venv.step(np.tile([0.0, 0.5, 0.0], (2, 1)).astype(np.float32))
-        assert obs.shape == (2, 288) and np.all(np.isfinite(obs))
-        assert np.any(obs[:, 32:] != 0.0)
+        assert obs.shape == (2, 288) and np.any(obs[:, 32:] != 0.0)
     finally:
         venv.close()
+    # each subprocess env gives what the same wrapper gives in this process on its seed (0 + index)
+    for index in range(2):
+        env = WorldModelObsWrapper(gym.make("CarRacing-v3"), wm_path)
+        env.reset(seed=index)
+        for _ in range(50):
+            alone, *_ = env.step(np.array([0.0, 0.5, 0.0], np.float32))
+        env.close()
+        np.testing.assert_allclose(obs[index], alone, atol=1e-5)
 
 
 def test_sb3_ppo_learns_on_the_wrapped_env(wm_path):
