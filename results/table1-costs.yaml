@@ -17,8 +17,9 @@ ppo:
       (results/table1-ppo-paper-wm2.json)
 ddpg:
   WM1: &ddpg
-    hours: 7 to 17
+    hours: 3.5 to 17
     basis: >-
-      500,000 env steps with one gradient step of batch 32 per transition, at the DDPG gradient-step and env rates
-      of docs/performance.md (Fused Adam), on 2 cores
+      500,000 env steps with one gradient step of batch 32 per transition: 19.6 ms a gradient step and 330 env
+      steps/s on an idle day (docs/performance.md, Off-policy gradient steps at batch 32 and 256), up to the
+      rates of busier days there (Fused Adam), on 2 cores
   WM2: *ddpg
