@@ -167,7 +167,9 @@ def read_costs(results_dir: str | os.PathLike) -> dict[str, dict[str, Any]]:
         return {}
     costs = read_yaml(path)
     for algo, columns in costs.items():
-        for column, cost in (columns or {}).items():
+        if not isinstance(columns, dict):
+            raise UserError(f"'{path}': {algo} must map Table I columns to their costs, got {columns!r}")
+        for column, cost in columns.items():
             if algo not in PAPER_TABLE1 or column not in PAPER_TABLE1[algo]:
                 raise UserError(f"'{path}': {algo} {column} is not a cell of Table I")
             if not isinstance(cost, dict) or not {"hours", "basis"} <= set(cost):

@@ -221,6 +221,11 @@ def test_evaluate_on_the_test_split(study):
         cli.main(["evaluate", str(path.parent / "run-0"), "--split", "test", "--seed", "3"])
 
 
+def _table_rows(doc) -> dict[str, list[str]]:
+    """A generated markdown table's rows by their first cell."""
+    return {line.split(" | ")[0]: line.split(" | ")[1:] for line in doc.read_text().splitlines() if line[:2] == "| "}
+
+
 def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
     _, result, _ = study
     results, doc = tmp_path / "results", tmp_path / "results.md"
@@ -229,7 +234,7 @@ def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
     (results / "other.json").write_text(json.dumps({**result, "name": "beyond the paper"}))
     doc.write_text("<!-- results:table1 -->\n<!-- /results:table1 -->\n")
     write_results_page(results, doc, figure=None)
-    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in doc.read_text().splitlines() if line[:2] == "| "}
+    rows = _table_rows(doc)
     mean = result["summary"]["mean"]
     assert rows["| CMA-ES"][4].startswith(
         f"[{mean['value']:.1f} [{mean['low']:.1f}, {mean['high']:.1f}]](results/cell.json)"
@@ -240,10 +245,13 @@ def test_table1_puts_each_study_in_its_cell_beside_the_paper(study, tmp_path):
     # a cell not run shows what one run of it takes, from the costs file beside the results
     (results / "table1-costs.yaml").write_text("ddpg:\n  WM1: {hours: 7 to 17, basis: measured rates}\n")
     write_results_page(results, doc, figure=None)
-    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in doc.read_text().splitlines() if line[:2] == "| "}
+    rows = _table_rows(doc)
     assert rows["| DDPG"][2] == "not run (one run: 7 to 17 h here)" and rows["| DDPG"][0] == "not run"
     (results / "table1-costs.yaml").write_text("ddpg:\n  WM3: {hours: 1, basis: x}\n")
     with pytest.raises(UserError, match="ddpg WM3 is not a cell of Table I"):
+        write_results_page(results, doc, figure=None)
+    (results / "table1-costs.yaml").write_text("ddpg: [WM1]\n")
+    with pytest.raises(UserError, match="ddpg must map Table I columns to their costs"):
         write_results_page(results, doc, figure=None)
     with pytest.raises(UserError, match="table1_column: 'WM3'"):
         StudyConfig(**{**study[0].__dict__, "table1_column": "WM3"})

@@ -158,6 +158,7 @@ def train_cmaes(
     folder = RunFolder(out_dir, CMAES.name, world_model)
     wm_config = load_world_model(world_model).config
     shape = (wm_config.obs_size, wm_config.action_dim)
+    n_params = LinearController.n_params(*shape)
     state_path = folder.path / STATE_FILE
     settings = _resume_settings(config, seed, dream)
     if folder.previous is not None and state_path.is_file():
@@ -167,7 +168,7 @@ def train_cmaes(
             _finish(folder, state)  # a run killed after its last generation's state was saved
             return folder.path
     else:
-        state = CMAESState(_new_es(LinearController.n_params(*shape), config, seed), settings)
+        state = CMAESState(_new_es(n_params, config, seed), settings)
     start = state.generation
     info = folder.start(
         config,
@@ -176,14 +177,12 @@ def train_cmaes(
         logs={"generations.csv": "generation", "selection.csv": "generation"},
         done=start,
         extra_seeds={"train": "generation g: sb3_worldmodel.agents.cmaes.generation_seeds(seed, g, trials)"},
-        controller={"obs_size": shape[0], "action_dim": shape[1], "n_params": LinearController.n_params(*shape)},
+        controller={"obs_size": shape[0], "action_dim": shape[1], "n_params": n_params},
         dream=settings["dream"],
     )
 
     from torch.utils.tensorboard import SummaryWriter
 
-    log = _GenerationLog(folder.path, SummaryWriter(str(folder.path / "tb"), purge_step=start + 1 if start else None))
-    bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     spec = AgentSpec(
         world_model=str(Path(world_model).resolve()),
         fast_env=config.fast_env,
@@ -193,6 +192,8 @@ def train_cmaes(
         skipped_tile_penalty=config.skipped_tile_penalty,
         batch_episodes=config.batch_episodes,
     )
+    log = _GenerationLog(folder.path, SummaryWriter(str(folder.path / "tb"), purge_step=start + 1 if start else None))
+    bar = tqdm(total=config.generations, initial=start, desc="cmaes", unit="gen", disable=not progress_bar)
     try:
         with contextlib.ExitStack() as stack:
             scorer = _Scorer(stack, spec, config, workers, backend, world_model, dream)
